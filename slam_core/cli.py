@@ -1,0 +1,186 @@
+"""The ``slam`` command line: generate, inspect, dead-reckon, evaluate, run and submit."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import types
+import typing
+from pathlib import Path
+from typing import Any
+
+from slam_core.errors import SlamError
+
+
+def _print_json(obj: object) -> None:
+    print(json.dumps(obj, indent=2))
+
+
+# ---------------------------------------------------------------- model <-> argparse
+def add_model_arguments(parser: argparse.ArgumentParser, model: type[Any]) -> None:
+    """One ``--option`` per field of a pydantic model, typed from its annotation."""
+    for name, info in model.model_fields.items():
+        flag = "--" + name.replace("_", "-")
+        annotation = info.annotation
+        origin = typing.get_origin(annotation)
+        args = [a for a in typing.get_args(annotation) if a is not type(None)]
+        if origin in (typing.Union, types.UnionType) and len(args) == 1:
+            annotation, origin = args[0], typing.get_origin(args[0])
+            args = list(typing.get_args(annotation))
+        help_text = (info.description or "") + f" (default: {info.default})"
+        if annotation is bool:
+            parser.add_argument(
+                flag, dest=name, action=argparse.BooleanOptionalAction, default=None, help=help_text
+            )
+        elif origin is typing.Literal:
+            parser.add_argument(
+                flag, dest=name, choices=[str(a) for a in args], default=None, help=help_text
+            )
+        elif annotation in (int, float, str):
+            parser.add_argument(flag, dest=name, type=annotation, default=None, help=help_text)
+        else:  # tuples, lists: JSON on the command line
+            parser.add_argument(
+                flag, dest=name, type=json.loads, default=None, help=help_text + " [JSON]"
+            )
+
+
+def model_from_args(model: type[Any], args: argparse.Namespace) -> Any:
+    """Build the model from the options the user gave (the rest keep their defaults)."""
+    given = {n: getattr(args, n) for n in model.model_fields if getattr(args, n, None) is not None}
+    return model(**given)
+
+
+# ---------------------------------------------------------------- commands
+def cmd_synth(args: argparse.Namespace) -> int:
+    from slam_core.synth import generate_drive
+
+    report = generate_drive(Path(args.out), args.duration, args.seed, progress=not args.quiet)
+    if not args.quiet:
+        _print_json(report)
+    return 0
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    from slam_core.io.dataset import dataset_facts, open_dataset
+
+    facts = dataset_facts(open_dataset(args.dataset))
+    _print_json(facts)
+    return 0
+
+
+def cmd_deadreckon(args: argparse.Namespace) -> int:
+    from slam_core.io.dataset import open_dataset
+    from slam_core.io.tum import write_tum
+    from slam_core.motion import odometry_of
+    from slam_core.plotting import plot_paths
+
+    ds = open_dataset(args.dataset)
+    odometry = odometry_of(ds)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_tum(out / "dead_reckoning.tum", odometry)
+    paths = {"dead reckoning": odometry}
+    if ds.ground_truth is not None:
+        paths["ground truth"] = ds.ground_truth
+    plot_paths(out / "dead_reckoning.png", paths, title=f"Dead reckoning: {ds.root.name}")
+    print(
+        f"wrote {out / 'dead_reckoning.tum'} ({len(odometry)} poses) and "
+        f"{out / 'dead_reckoning.png'}"
+    )
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from slam_core.io.tum import read_tum
+    from slam_core.metrics import trajectory_error
+
+    result = trajectory_error(read_tum(Path(args.estimate)), read_tum(Path(args.reference)))
+    if args.json:
+        _print_json(result)
+        return 0
+    print(f"poses matched: {result['n']}")
+    for key in ("raw", "aligned"):
+        stats = result[key]
+        assert isinstance(stats, dict)
+        label = "no alignment" if key == "raw" else "SE(2)-aligned"
+        print(
+            f"ATE {label:>13}: rmse {stats['rmse']:.3f} m  mean {stats['mean']:.3f} m  "
+            f"max {stats['max']:.3f} m"
+        )
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from slam_core.config import RunParams
+    from slam_core.pipeline import run_slam
+
+    params = model_from_args(RunParams, args)
+    summary = run_slam(Path(args.dataset), Path(args.out), params, progress=not args.quiet)
+    if not args.quiet:
+        _print_json({k: summary[k] for k in ("timings", "error") if k in summary})
+        print(f"artefacts in {args.out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="slam", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("synth", help="generate a drive with ground truth in the dataset layout")
+    p.add_argument("out")
+    p.add_argument("--duration", type=float, default=300.0, help="seconds (default 300)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_synth)
+
+    p = sub.add_parser("info", help="counts, rates, duration, extent and problems of a dataset")
+    p.add_argument("dataset")
+    p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser("deadreckon", help="dead-reckoned trajectory (TUM) and a plot")
+    p.add_argument("dataset")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_deadreckon)
+
+    p = sub.add_parser("eval", help="absolute trajectory error of EST against REF (TUM files)")
+    p.add_argument("estimate")
+    p.add_argument("reference")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("run", help="particle-filter SLAM on a dataset")
+    p.add_argument("dataset")
+    p.add_argument("--out", required=True)
+    p.add_argument("--quiet", action="store_true")
+    try:
+        from slam_core.config import RunParams
+
+        add_model_arguments(p, RunParams)
+    except ImportError:  # engine not installed in this build
+        pass
+    p.set_defaults(func=cmd_run)
+
+    try:
+        from service.client_cli import add_client_commands
+
+        add_client_commands(sub)
+    except ImportError:
+        pass
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except SlamError as exc:
+        print(f"slam {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

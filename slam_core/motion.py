@@ -1,0 +1,137 @@
+"""Differential-drive motion from wheel encoders and a fibre-optic gyro (PAPER.md, eq. 26-34).
+
+Between two encoder stamps: each wheel's distance from its count difference and its own
+diameter, the yaw increment from the gyro samples in that interval, and the discrete-time
+model
+
+    x' = x + v tau sinc(w tau / 2) cos(theta + w tau / 2)
+    y' = y + v tau sinc(w tau / 2) sin(theta + w tau / 2)
+    theta' = theta + w tau
+
+with sinc(a) = sin(a) / a. Everything is vectorised over the whole drive.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from slam_core.calibration import EncoderParams, Extrinsic
+from slam_core.errors import GeometryError
+from slam_core.trajectory import Trajectory
+
+if TYPE_CHECKING:
+    from slam_core.io.dataset import Dataset
+
+
+def sinc(a: np.ndarray) -> np.ndarray:
+    """Unnormalised sinc, sin(a) / a, with sinc(0) = 1."""
+    return np.sinc(np.asarray(a) / np.pi)
+
+
+def gyro_yaw_increments(
+    fog_t: np.ndarray, fog_delta: np.ndarray, stamps: np.ndarray, fog: Extrinsic | None = None
+) -> np.ndarray:
+    """(M-1,) vehicle yaw change in radians between consecutive ``stamps`` (M,) int64 ns.
+
+    ``fog_delta`` (F, 3) holds per-sample angle increments in the gyro frame; a sample
+    stamped t belongs to the interval (t_{k-1}, t_k] containing it. The gyro's mounting
+    rotation maps its increments into the vehicle frame (identity on the real car).
+    """
+    if fog_delta.ndim != 2 or fog_delta.shape != (fog_t.shape[0], 3):
+        raise GeometryError(f"fog_delta must be (F, 3), got {fog_delta.shape}")
+    rotation = np.eye(3) if fog is None else fog.rotation
+    d_yaw = fog_delta @ rotation[2]
+    cumulative = np.concatenate([[0.0], np.cumsum(d_yaw)])
+    index = np.searchsorted(fog_t, stamps, side="right")
+    return np.diff(cumulative[index])
+
+
+def wheel_distances(counts: np.ndarray, encoder: EncoderParams) -> np.ndarray:
+    """(E-1, 2) distance in metres of the left and right wheel between encoder rows.
+
+    ``counts`` (E, 2) cumulative ticks; each wheel uses its own diameter.
+    """
+    mpt = np.array(encoder.metres_per_tick)
+    return np.diff(counts, axis=0).astype(np.float64) * mpt
+
+
+def integrate(start: np.ndarray, distance: np.ndarray, d_yaw: np.ndarray) -> np.ndarray:
+    """(K+1, 3) poses from a start pose (3,) and K steps of travelled distance and yaw change.
+
+    Uses the sinc form of eq. 34 (exact for a constant-curvature arc); v tau = distance and
+    w tau = d_yaw, so the step lengths need no dt.
+    """
+    yaw = start[2] + np.concatenate([[0.0], np.cumsum(d_yaw)])
+    mid = yaw[:-1] + d_yaw / 2.0
+    chord = distance * sinc(d_yaw / 2.0)
+    poses = np.empty((distance.shape[0] + 1, 3))
+    poses[:, 0] = start[0] + np.concatenate([[0.0], np.cumsum(chord * np.cos(mid))])
+    poses[:, 1] = start[1] + np.concatenate([[0.0], np.cumsum(chord * np.sin(mid))])
+    poses[:, 2] = yaw
+    return poses
+
+
+def velocities(
+    encoder_t: np.ndarray, distance: np.ndarray, d_yaw: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Linear (m/s) and angular (rad/s) velocity per encoder interval: (E-1,) each."""
+    tau = np.diff(encoder_t) / 1e9
+    return distance / tau, d_yaw / tau
+
+
+def dead_reckon(
+    encoder_t: np.ndarray,
+    encoder_counts: np.ndarray,
+    fog_t: np.ndarray,
+    fog_delta: np.ndarray,
+    encoder: EncoderParams,
+    fog: Extrinsic | None = None,
+    start: np.ndarray | None = None,
+) -> Trajectory:
+    """A pose at every encoder stamp from encoder counts and gyro increments.
+
+    ``encoder_counts`` (E, 2) cumulative [left, right] ticks; the first pose is ``start``
+    (default the origin, yaw 0). The centre distance is the mean of the two wheels.
+    """
+    if encoder_counts.shape != (encoder_t.shape[0], 2):
+        raise GeometryError(f"encoder_counts must be (E, 2), got {encoder_counts.shape}")
+    wheels = wheel_distances(encoder_counts, encoder)
+    distance = wheels.mean(axis=1)
+    d_yaw = gyro_yaw_increments(fog_t, fog_delta, encoder_t, fog)
+    origin = np.zeros(3) if start is None else np.asarray(start, dtype=np.float64)
+    return Trajectory(t_ns=encoder_t.copy(), poses=integrate(origin, distance, d_yaw))
+
+
+def odometry_of(dataset: Dataset) -> Trajectory:
+    """Dead-reckoned trajectory of a loaded dataset, with its own calibration."""
+    cal = dataset.calibration
+    return dead_reckon(
+        dataset.encoder_t,
+        dataset.encoder_counts,
+        dataset.fog_t,
+        dataset.fog_delta,
+        cal.encoder,
+        cal.vehicle_to_fog,
+    )
+
+
+def relative_motion(poses: np.ndarray) -> np.ndarray:
+    """(K-1, 3) increments [dx, dy, dyaw] between consecutive (K, 3) poses.
+
+    Expressed in the earlier pose's frame, so they can be applied to any other pose.
+    """
+    d = np.diff(poses, axis=0)
+    c, s = np.cos(poses[:-1, 2]), np.sin(poses[:-1, 2])
+    return np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]])
+
+
+def compose(poses: np.ndarray, increments: np.ndarray) -> np.ndarray:
+    """Apply body-frame increments (..., 3) to poses (..., 3): the inverse of relative_motion."""
+    c, s = np.cos(poses[..., 2]), np.sin(poses[..., 2])
+    out = np.empty(np.broadcast_shapes(poses.shape, increments.shape))
+    out[..., 0] = poses[..., 0] + c * increments[..., 0] - s * increments[..., 1]
+    out[..., 1] = poses[..., 1] + s * increments[..., 0] + c * increments[..., 1]
+    out[..., 2] = poses[..., 2] + increments[..., 2]
+    return out
