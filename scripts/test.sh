@@ -4,9 +4,6 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-PYTHON=${PYTHON:-python3.11}
-command -v "$PYTHON" >/dev/null || PYTHON=python3
-
 # System packages the tests start themselves (a real Redis server).
 if ! command -v redis-server >/dev/null; then
     if [ "$(id -u)" = 0 ]; then
@@ -17,14 +14,7 @@ if ! command -v redis-server >/dev/null; then
         exit 1
     fi
 fi
-
-if [ ! -x .venv/bin/python ]; then
-    echo "== creating .venv"
-    "$PYTHON" -m venv .venv
-fi
-echo "== installing the project and its pinned dependencies"
-.venv/bin/python -m pip install -q --upgrade pip >/dev/null
-.venv/bin/python -m pip install -q -c requirements.lock -e '.[dev,service]'
+bash scripts/setup.sh
 
 echo "== ruff"
 .venv/bin/ruff check .

@@ -123,6 +123,29 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_convert(args: argparse.Namespace) -> int:
+    from slam_core.io.convert import convert_carmen
+    from slam_core.odometry import DriftModel
+
+    drift = None
+    if args.drift:
+        drift = DriftModel(
+            scale_error=args.scale_error,
+            yaw_bias=args.yaw_bias,
+            distance_noise=args.distance_noise,
+            yaw_noise=args.yaw_noise,
+        )
+    report = convert_carmen(Path(args.log), Path(args.out), drift=drift, seed=args.seed)
+    _print_json(report)
+    return 0
+
+
+def _drift_defaults() -> dict[str, float]:
+    from slam_core.odometry import DriftModel
+
+    return dict(DriftModel().__dict__)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="slam", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -148,6 +171,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("reference")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("convert", help="write another log format in the dataset layout")
+    p.add_argument("format", choices=["carmen"])
+    p.add_argument("log", help="CARMEN log (plain or .gz)")
+    p.add_argument("out")
+    p.add_argument(
+        "--drift",
+        action="store_true",
+        help="derive drifting wheel odometry and gyro instead of exact ones",
+    )
+    defaults = _drift_defaults()
+    p.add_argument("--scale-error", type=float, default=defaults["scale_error"])
+    p.add_argument("--yaw-bias", type=float, default=defaults["yaw_bias"], help="rad/s")
+    p.add_argument("--distance-noise", type=float, default=defaults["distance_noise"])
+    p.add_argument("--yaw-noise", type=float, default=defaults["yaw_noise"], help="rad/sqrt(s)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_convert)
 
     p = sub.add_parser("run", help="particle-filter SLAM on a dataset")
     p.add_argument("dataset")
@@ -177,6 +217,8 @@ def main(argv: list[str] | None = None) -> int:
     except SlamError as exc:
         print(f"slam {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # output piped into head and the like
+        return 0
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
