@@ -1,0 +1,86 @@
+# The SLAM service: Redis (broker and job records, append-only file on a volume), the HTTP
+# API and a scalable pool of workers sharing one storage volume.
+#   docker compose up --wait                   # all healthy, API on ${SLAM_PORT:-8000}
+#   docker compose up --wait --scale worker=3  # more workers
+#   docker compose --profile monitoring up -d  # plus Flower on ${FLOWER_PORT:-5555}
+# Settings come from the environment or a .env file beside this one (see .env.example).
+
+x-slam-env: &slam-env
+  SLAM_REDIS_URL: redis://redis:6379/0
+  SLAM_STORAGE_ROOT: /data
+  SLAM_API_KEYS: ${SLAM_API_KEYS:-demo-key}
+  SLAM_CHUNK_SCANS: ${SLAM_CHUNK_SCANS:-2000}
+
+services:
+  redis:
+    image: ${REDIS_IMAGE:-redis:7}
+    command: ["redis-server", "--appendonly", "yes", "--appendfsync", "everysec", "--dir", "/data"]
+    volumes:
+      - redis-data:/data
+    healthcheck:
+      test: ["CMD", "redis-cli", "ping"]
+      interval: 5s
+      timeout: 3s
+      retries: 20
+    restart: unless-stopped
+
+  api:
+    build:
+      context: .
+      args:
+        PYTHON_IMAGE: ${PYTHON_IMAGE:-python:3.11-slim-bookworm}
+    image: ${SLAM_IMAGE:-slam-service:latest}
+    command: ["/opt/venv/bin/uvicorn", "--factory", "service.main:create_app",
+              "--host", "0.0.0.0", "--port", "8000"]
+    environment: *slam-env
+    ports:
+      - "${SLAM_BIND:-127.0.0.1}:${SLAM_PORT:-8000}:8000"
+    volumes:
+      - storage:/data
+    depends_on:
+      redis:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "/opt/venv/bin/python", "-c",
+             "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=4)"]
+      interval: 5s
+      timeout: 5s
+      retries: 30
+      start_period: 10s
+    restart: unless-stopped
+
+  worker:
+    image: ${SLAM_IMAGE:-slam-service:latest}
+    command: ["/opt/venv/bin/celery", "-A", "worker.app", "worker", "--loglevel=INFO",
+              "--concurrency=${SLAM_WORKER_CONCURRENCY:-1}", "-Q", "slam", "-n", "worker@%h"]
+    environment: *slam-env
+    volumes:
+      - storage:/data
+    depends_on:
+      redis:
+        condition: service_healthy
+      api:
+        condition: service_started
+    healthcheck:
+      test: ["CMD-SHELL", "/opt/venv/bin/celery -A worker.app inspect ping -d worker@$$HOSTNAME --timeout 5 | grep -q pong"]
+      interval: 10s
+      timeout: 15s
+      retries: 30
+      start_period: 15s
+    stop_grace_period: 30s
+    restart: unless-stopped
+
+  flower:
+    image: ${SLAM_IMAGE:-slam-service:latest}
+    profiles: ["monitoring"]
+    command: ["/opt/venv/bin/celery", "-A", "worker.app", "flower", "--port=5555"]
+    environment: *slam-env
+    ports:
+      - "${SLAM_BIND:-127.0.0.1}:${FLOWER_PORT:-5555}:5555"
+    depends_on:
+      redis:
+        condition: service_healthy
+
+volumes:
+  redis-data:
+  storage:

@@ -1,0 +1,212 @@
+"""Frames of a run (map, path, particles, optionally texture) and the video made from them.
+
+Frames are rendered straight from the grid's tiles at a coarser cell size (each tile
+shrunk by a max/min block reduction that keeps walls visible), so a frame costs in
+proportion to the tiles seen, never a dense copy of the whole map at full resolution.
+The video is H.264 in an MP4 (yuv420p, +faststart, so browsers play it while it loads),
+encoded by the ffmpeg that the imageio-ffmpeg wheel ships; the preview is an animated WebP.
+"""
+
+from __future__ import annotations
+
+import subprocess
+from collections.abc import Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from slam_core.artifacts import COLOURS
+from slam_core.errors import SlamError
+from slam_core.grid import TiledGrid
+
+PARTICLE_COLOUR = (60, 220, 60)
+
+
+def coarse_map(grid: TiledGrid, factor: int) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) float32 log-odds at ``factor`` x the grid's cell size over the allocated
+    tiles' bounding box (row 0 = lowest y), and the world (x, y) of its lower-left corner.
+
+    A block is occupied if any cell is, else free if any cell is free.
+    """
+    ts = grid.tile_size
+    if ts % factor:
+        raise SlamError(f"frame scale factor {factor} must divide the tile size {ts}")
+    rows, cols = np.nonzero(grid.table >= 0)
+    if rows.size == 0:
+        return np.zeros((0, 0), np.float32), np.zeros(2)
+    ids = grid.table[rows, cols]
+    k = ts // factor
+    blocks = grid.pool[ids].reshape(-1, k, factor, k, factor)
+    hi, lo = blocks.max(axis=(2, 4)), blocks.min(axis=(2, 4))
+    small = np.where(hi > 0, hi, lo)
+    r0, c0 = rows.min(), cols.min()
+    out = np.zeros(((rows.max() - r0 + 1) * k, (cols.max() - c0 + 1) * k), np.float32)
+    for tile, r, c in zip(small, rows - r0, cols - c0, strict=True):
+        out[r * k : (r + 1) * k, c * k : (c + 1) * k] = tile
+    origin = np.array([(grid.tx0 + c0) * ts, (grid.ty0 + r0) * ts], float) * grid.resolution
+    return out, origin
+
+
+def render_frame(
+    grid: TiledGrid,
+    path_xy: np.ndarray,
+    particles: np.ndarray | None = None,
+    max_side: int = 1024,
+    texture: tuple[np.ndarray, np.ndarray, tuple[float, float], float] | None = None,
+) -> np.ndarray:
+    """(H, W, 3) uint8 RGB frame, north up, at most ``max_side`` pixels on a side.
+
+    ``path_xy``: (N, 2) world path in metres; ``particles``: (P, 3) poses to dot;
+    ``texture``: (RGB image north up, coverage mask, lower-left world corner, cell size)
+    painted under free cells where it has colour.
+    """
+    span = max(grid.table.shape) * grid.tile_size if grid.table.size else 1
+    factor = 1
+    while span / factor > max_side and factor < grid.tile_size:
+        factor *= 2
+    lo, origin = coarse_map(grid, factor)
+    cell = grid.resolution * factor
+    img = np.empty((*lo.shape, 3), np.uint8)
+    img[:] = COLOURS["unknown"]
+    img[lo < 0] = COLOURS["free"]
+    if texture is not None and lo.size:
+        _paint_texture(img, lo, origin, cell, *texture)
+    img[lo > 0] = COLOURS["occupied"]
+    img = img[::-1].copy()  # north up
+
+    def to_px(xy: np.ndarray) -> np.ndarray:
+        col = (xy[:, 0] - origin[0]) / cell
+        row = lo.shape[0] - (xy[:, 1] - origin[1]) / cell
+        return np.stack([col, row], axis=1).round().astype(np.int32)
+
+    if len(path_xy) >= 2 and img.size:
+        cv2.polylines(
+            img, [to_px(path_xy).reshape(-1, 1, 2)], False, COLOURS["path"], 1, lineType=cv2.LINE_AA
+        )
+    if particles is not None and img.size:
+        for x, y in to_px(particles[:, :2]):
+            cv2.circle(img, (int(x), int(y)), 1, PARTICLE_COLOUR, -1)
+    return img
+
+
+def _paint_texture(
+    img: np.ndarray,
+    lo: np.ndarray,
+    origin: np.ndarray,
+    cell: float,
+    tex_rgb: np.ndarray,
+    tex_mask: np.ndarray,
+    tex_origin: tuple[float, float],
+    tex_cell: float,
+) -> None:
+    """Sample the texture (north-up image) at each map pixel's centre; paint where covered."""
+    rows, cols = np.mgrid[0 : lo.shape[0], 0 : lo.shape[1]]
+    x = origin[0] + (cols + 0.5) * cell
+    y = origin[1] + (rows + 0.5) * cell
+    tc = np.floor((x - tex_origin[0]) / tex_cell).astype(np.int64)
+    tr = tex_rgb.shape[0] - 1 - np.floor((y - tex_origin[1]) / tex_cell).astype(np.int64)
+    ok = (tc >= 0) & (tr >= 0) & (tc < tex_rgb.shape[1]) & (tr < tex_rgb.shape[0])
+    ok[ok] = tex_mask[tr[ok], tc[ok]]
+    img[ok] = tex_rgb[tr[ok], tc[ok]]
+
+
+def write_png(path: Path, rgb: np.ndarray) -> None:
+    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
+        raise SlamError(f"could not write {path}")
+
+
+def _ffmpeg() -> str:
+    import imageio_ffmpeg
+
+    return str(imageio_ffmpeg.get_ffmpeg_exe())
+
+
+def _letterbox(rgb: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Scale ``rgb`` to fit (width, height) keeping its aspect; pad with the unknown colour."""
+    canvas = np.empty((height, width, 3), np.uint8)
+    canvas[:] = COLOURS["unknown"]
+    if rgb.size == 0:
+        return canvas
+    scale = min(width / rgb.shape[1], height / rgb.shape[0])
+    w, h = max(1, int(rgb.shape[1] * scale)), max(1, int(rgb.shape[0] * scale))
+    interp = cv2.INTER_AREA if scale < 1 else cv2.INTER_NEAREST
+    small = cv2.resize(rgb, (w, h), interpolation=interp)
+    y0, x0 = (height - h) // 2, (width - w) // 2
+    canvas[y0 : y0 + h, x0 : x0 + w] = small
+    return canvas
+
+
+def _encode(
+    frames: Sequence[Path], out: Path, size: tuple[int, int], fps: float, codec_args: list[str]
+) -> Path:
+    width, height = size
+    cmd = [
+        _ffmpeg(),
+        "-y",
+        "-loglevel",
+        "error",
+        "-f",
+        "rawvideo",
+        "-pix_fmt",
+        "rgb24",
+        "-s",
+        f"{width}x{height}",
+        "-r",
+        f"{fps:g}",
+        "-i",
+        "-",
+        *codec_args,
+        str(out),
+    ]
+    proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert proc.stdin is not None
+    try:
+        for frame in frames:
+            bgr = cv2.imread(str(frame), cv2.IMREAD_COLOR)
+            if bgr is None:
+                raise SlamError(f"cannot read frame {frame}")
+            proc.stdin.write(_letterbox(bgr[:, :, ::-1], width, height).tobytes())
+    finally:
+        proc.stdin.close()
+        err = proc.stderr.read().decode() if proc.stderr else ""
+        code = proc.wait()
+    if code != 0:
+        raise SlamError(f"ffmpeg failed writing {out.name}: {err.strip()[:500]}")
+    return out
+
+
+def write_video(
+    frames: Sequence[Path], out: Path, fps: float = 20.0, size: tuple[int, int] = (1280, 720)
+) -> Path:
+    """H.264 MP4 of the frame PNGs, letterboxed to ``size`` (even sides, browser-safe)."""
+    if not frames:
+        raise SlamError("no frames to make a video from")
+    args = [
+        "-c:v",
+        "libx264",
+        "-preset",
+        "veryfast",
+        "-crf",
+        "23",
+        "-pix_fmt",
+        "yuv420p",
+        "-movflags",
+        "+faststart",
+    ]
+    return _encode(frames, out, size, fps, args)
+
+
+def write_preview(
+    frames: Sequence[Path],
+    out: Path,
+    max_frames: int = 60,
+    fps: float = 8.0,
+    size: tuple[int, int] = (480, 270),
+) -> Path:
+    """A small looping animated WebP of at most ``max_frames`` evenly picked frames."""
+    if not frames:
+        raise SlamError("no frames to make a preview from")
+    pick = np.unique(np.linspace(0, len(frames) - 1, min(max_frames, len(frames))).astype(int))
+    args = ["-c:v", "libwebp_anim", "-loop", "0", "-quality", "70", "-an"]
+    return _encode([frames[i] for i in pick], out, size, fps, args)

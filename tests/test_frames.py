@@ -1,0 +1,70 @@
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+import numpy as np
+
+from slam_core.artifacts import COLOURS
+from slam_core.frames import (
+    _ffmpeg,
+    coarse_map,
+    render_frame,
+    write_png,
+    write_preview,
+    write_video,
+)
+from slam_core.grid import TiledGrid
+
+
+def _grid_with_wall() -> TiledGrid:
+    grid = TiledGrid(0.5, tile_size=16)
+    grid.reserve(-10, -10, 10, 10)
+    for ix in range(-20, 20):
+        for iy in range(-20, 20):
+            tx, ty = (ix >> grid.shift) - grid.tx0, (iy >> grid.shift) - grid.ty0
+            if grid.table[ty, tx] < 0:
+                grid.table[ty, tx] = grid.n_tiles
+                grid.n_tiles_arr[0] += 1
+            value = 3.0 if ix == 10 else -1.0
+            grid.pool[grid.table[ty, tx], iy & 15, ix & 15] = value
+    return grid
+
+
+def test_coarse_map_keeps_walls() -> None:
+    grid = _grid_with_wall()
+    fine, _ = coarse_map(grid, 1)
+    small, origin = coarse_map(grid, 4)
+    assert small.shape == (fine.shape[0] // 4, fine.shape[1] // 4)
+    # The one-cell-thick wall survives a 4x reduction in every row block it crosses.
+    wall_col = (10 * 0.5 - origin[0]) // 2.0
+    assert (small[:, int(wall_col)] > 0).sum() == 40 // 4
+    assert (small < 0).sum() > 0
+
+
+def test_frame_colours_path_and_particles() -> None:
+    grid = _grid_with_wall()
+    path = np.array([[-5.0, 0.0], [0.0, 0.0]])
+    img = render_frame(grid, path, particles=np.array([[2.0, 2.0, 0.0]]))
+    colours = {tuple(c) for c in img.reshape(-1, 3)}
+    assert tuple(COLOURS["occupied"]) in colours and tuple(COLOURS["free"]) in colours
+    assert any(c[0] > 150 and c[1] < 120 for c in colours)  # red path
+    assert any(c[1] > 150 and c[0] < 120 for c in colours)  # green particle
+
+
+def test_video_is_h264_and_preview_is_animated_webp(tmp_path: Path) -> None:
+    grid = _grid_with_wall()
+    frames = []
+    for k in range(12):
+        p = tmp_path / f"frame_{k:05d}.png"
+        write_png(p, render_frame(grid, np.array([[-5.0, 0.0], [-5.0 + k, 0.0]])))
+        frames.append(p)
+    mp4 = write_video(frames, tmp_path / "slam.mp4", fps=10)
+    probe = subprocess.run(
+        [_ffmpeg(), "-hide_banner", "-i", str(mp4)], capture_output=True, text=True
+    ).stderr
+    assert "Video: h264" in probe and "yuv420p" in probe and "1280x720" in probe
+    assert mp4.read_bytes()[4:8] == b"ftyp"
+    webp = write_preview(frames, tmp_path / "preview.webp")
+    data = webp.read_bytes()
+    assert data[:4] == b"RIFF" and data[8:12] == b"WEBP" and b"ANIM" in data[:100]
