@@ -1,11 +1,43 @@
 #!/usr/bin/env bash
-# The main job on a built-in default: generate a 300 s urban drive with ground truth, run
-# particle-filter SLAM on it, and leave the maps and trajectories in OUT (default ./demo-out).
+# The main job in one command: bring up the stack (Redis, API, a worker), generate a demo
+# drive with stereo images inside the image, submit it over HTTP, follow the job and
+# download its artefacts (map, trajectory, texture, video) into OUT (default ./demo-out).
+# Needs Docker with Compose v2 and nothing else. The stack stays up afterwards
+# (`docker compose down -v` removes it).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-OUT=${1:-demo-out}
-bash scripts/setup.sh
-.venv/bin/slam synth "$OUT/drive" --duration 300 --seed 3
-.venv/bin/slam run "$OUT/drive" --out "$OUT/run"
-.venv/bin/slam eval "$OUT/run/trajectory.tum" "$OUT/drive/ground_truth.tum"
-echo "artefacts: $OUT/run (occupancy.png, trajectory.tum, summary.json)"
+OUT=$(realpath -m "${1:-demo-out}")
+DURATION=${DEMO_DURATION:-300}
+KEY=${SLAM_API_KEYS:-demo-key}
+KEY=${KEY%%,*}
+mkdir -p "$OUT"
+
+# Machines that cannot pull from a registry build stand-ins for the base images first.
+if [ -z "${PYTHON_IMAGE:-}" ] && ! docker image inspect python:3.11-slim-bookworm >/dev/null 2>&1 \
+    && ! timeout 60 docker pull -q python:3.11-slim-bookworm >/dev/null 2>&1; then
+    echo "== no registry access: building local base images (scripts/docker_env.sh)"
+    while IFS= read -r line; do export "${line?}"; done < <(bash scripts/docker_env.sh)
+fi
+
+echo "== starting the stack"
+docker compose up -d --build --wait
+
+echo "== generating a ${DURATION} s drive with stereo images and submitting it"
+docker compose run --rm -T --no-deps --user "$(id -u):$(id -g)" \
+    -e NUMBA_CACHE_DIR=/tmp/numba -e MPLCONFIGDIR=/tmp/mpl -e HOME=/tmp \
+    -v "$OUT:/out" --entrypoint /bin/sh api -c "
+    set -e
+    slam synth /tmp/demo-drive --duration $DURATION --seed 3 --stereo --quiet
+    slam submit /tmp/demo-drive --server http://api:8000 --key '$KEY' --wait --out /out
+    python3 - <<'PY'
+import json
+s = json.load(open('/out/summary.json'))
+e = s.get('error') or {}
+slam, dr = e.get('slam', {}).get('aligned', {}), e.get('dead_reckoning', {}).get('aligned', {})
+if slam:
+    print(f\"trajectory error (RMSE after SE(2) alignment): SLAM {slam['rmse']:.2f} m, \"
+          f\"dead reckoning {dr.get('rmse', float('nan')):.2f} m\")
+PY
+"
+echo "== artefacts in $OUT:"
+ls -1 "$OUT"

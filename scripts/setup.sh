@@ -10,4 +10,4 @@ if [ ! -x .venv/bin/python ]; then
 fi
 echo "== installing the project and its pinned dependencies"
 .venv/bin/python -m pip install -q --upgrade pip >/dev/null
-.venv/bin/python -m pip install -q -c requirements.lock -e '.[dev,service]'
+.venv/bin/python -m pip install -q -c requirements.lock -c requirements-dev.lock -e '.[dev,service]'

@@ -16,6 +16,12 @@ if ! command -v redis-server >/dev/null; then
 fi
 bash scripts/setup.sh
 
+# The compose tests need a Docker engine; in CI they are required, so set it up here.
+if [ "${CI:-}" = "true" ] || [ "${SLAM_COMPOSE_TESTS:-}" = "1" ]; then
+    echo "== docker engine, compose and local base images"
+    while IFS= read -r line; do export "${line?}"; done < <(bash scripts/docker_env.sh)
+fi
+
 echo "== ruff"
 .venv/bin/ruff check .
 .venv/bin/ruff format --check .

@@ -53,9 +53,12 @@ def model_from_args(model: type[Any], args: argparse.Namespace) -> Any:
 
 # ---------------------------------------------------------------- commands
 def cmd_synth(args: argparse.Namespace) -> int:
-    from slam_core.synth import generate_drive
+    from slam_core.synth import SynthConfig, generate_drive
 
-    report = generate_drive(Path(args.out), args.duration, args.seed, progress=not args.quiet)
+    config = SynthConfig(stereo_images=True) if args.stereo else None
+    report = generate_drive(
+        Path(args.out), args.duration, args.seed, config=config, progress=not args.quiet
+    )
     if not args.quiet:
         _print_json(report)
     return 0
@@ -154,6 +157,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("out")
     p.add_argument("--duration", type=float, default=300.0, help="seconds (default 300)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--stereo", action="store_true", help="also render stereo image pairs")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_synth)
 
