@@ -1,0 +1,234 @@
+"""The texture stage of a run: every stereo pair of the dataset, placed with the SLAM pose
+at its stamp, accumulated into a :class:`TextureMap`; the artefacts and the metrics.
+
+Resumable like the engine: ``TextureBuilder.run(max_pairs)`` processes the next pairs and
+``state_dict`` / ``from_state_dict`` carry everything, so a worker can checkpoint between
+chunks of pairs.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from slam_core.calibration import Calibration
+from slam_core.errors import DatasetError, SlamError
+from slam_core.lidar import vehicle_to_world
+from slam_core.texture import (
+    StereoRig,
+    TextureMap,
+    TextureParams,
+    decode_bayer,
+    needs_rectification,
+    road_points,
+)
+from slam_core.trajectory import Trajectory
+
+
+def stereo_rig(calibration: Calibration) -> StereoRig | None:
+    """The rig of a dataset, or None when its stereo calibration is absent."""
+    c = calibration
+    if not (c.left_camera and c.right_camera and c.stereo_baseline_m and c.vehicle_to_stereo):
+        return None
+    return StereoRig.from_calibration(
+        c.left_camera, c.right_camera, c.stereo_baseline_m, c.vehicle_to_stereo
+    )
+
+
+def read_raw(path: Path) -> np.ndarray:
+    """A one-channel 8-bit Bayer image, or a DatasetError naming the file."""
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise DatasetError("not a readable PNG image", file=path)
+    if raw.ndim != 2 or raw.dtype != np.uint8:
+        raise DatasetError(
+            f"expected a one-channel 8-bit Bayer image, got shape {raw.shape} {raw.dtype}",
+            file=path,
+        )
+    return raw
+
+
+class TextureBuilder:
+    """Accumulates the texture of ``pairs`` ((t_ns, left, right) paths) along ``trajectory``."""
+
+    def __init__(
+        self,
+        pairs: list[tuple[int, Path, Path]],
+        rig: StereoRig,
+        trajectory: Trajectory,
+        params: TextureParams,
+    ) -> None:
+        t0, t1 = trajectory.t_ns[0], trajectory.t_ns[-1]
+        # Pairs outside the trajectory's time span have no pose to place them with.
+        self.pairs = [p for p in pairs[:: params.image_stride] if t0 <= p[0] <= t1]
+        self.rig, self.trajectory, self.params = rig, trajectory, params
+        self.texture = TextureMap(params.resolution)
+        self.done = 0
+        self.rectify: bool | None = params.rectify
+        self.seconds = 0.0
+        self.points = 0
+        self.skipped: list[str] = []
+
+    @property
+    def total(self) -> int:
+        return len(self.pairs)
+
+    def run(
+        self, max_pairs: int | None = None, progress: Callable[[int], None] | None = None
+    ) -> int:
+        end = self.total if max_pairs is None else min(self.total, self.done + max_pairs)
+        start = self.done
+        for t_ns, left_path, right_path in self.pairs[start:end]:
+            began = time.perf_counter()
+            try:
+                left, right = read_raw(left_path), read_raw(right_path)
+            except DatasetError as exc:  # one bad image must not sink the run
+                self.skipped.append(str(exc))
+            else:
+                if self.rectify is None:
+                    self.rectify = needs_rectification(
+                        self.rig, decode_bayer(left), decode_bayer(right)
+                    )
+                pair = road_points(left, right, self.rig, self.params, self.rectify)
+                pose = self.trajectory.interpolate(np.array([t_ns], dtype=np.int64))[0]
+                world = vehicle_to_world(pair.points_vehicle[:, :2], pose)
+                self.texture.add(world, pair.rgb)
+                self.points += int(world.shape[0])
+            self.done += 1
+            self.seconds += time.perf_counter() - began
+            if progress is not None:
+                progress(1)
+        return end - start
+
+    def stats(self) -> dict[str, Any]:
+        return {
+            "pairs": self.total,
+            "pairs_done": self.done,
+            "rectified": self.rectify,
+            "road_points": self.points,
+            "cells_covered": self.texture.cells_covered(),
+            "resolution_m": self.params.resolution,
+            "seconds": round(self.seconds, 3),
+            "seconds_per_pair": round(self.seconds / self.done, 4) if self.done else None,
+            "skipped": self.skipped,
+        }
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        state = self.texture.state_dict()
+        state.update(
+            texture_done=np.array(self.done),
+            texture_rectify=np.array(-1 if self.rectify is None else int(self.rectify)),
+            texture_seconds=np.array(self.seconds),
+            texture_points=np.array(self.points),
+            texture_skipped=np.array(json.dumps(self.skipped)),
+        )
+        return state
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        self.texture = TextureMap.from_state_dict(state)
+        self.done = int(state["texture_done"])
+        rect = int(state["texture_rectify"])
+        self.rectify = None if rect < 0 else bool(rect)
+        self.seconds = float(state["texture_seconds"])
+        self.points = int(state["texture_points"])
+        self.skipped = list(json.loads(str(state["texture_skipped"])))
+
+
+def write_texture(out_dir: Path, texture: TextureMap) -> list[Path]:
+    """texture.png (north up, uncovered cells transparent), texture.npy and texture.json."""
+    image, mask, origin = texture.mean_image()
+    if image.size == 0:
+        raise SlamError("the texture map is empty: no road points were found")
+    npy = out_dir / "texture.npy"
+    np.save(npy, image)
+    rgba = np.dstack([image[:, :, ::-1], np.where(mask, 255, 0).astype(np.uint8)])
+    png = out_dir / "texture.png"
+    cv2.imwrite(str(png), rgba)
+    meta = {
+        "origin": list(origin),
+        "resolution": texture.resolution,
+        "shape": list(image.shape),
+        "indexing": "image[row, col], row 0 = north (largest y); cell lower-left corner = "
+        "(origin_x + col * res, origin_y + (rows - 1 - row) * res)",
+        "cells_covered": int(mask.sum()),
+    }
+    js = out_dir / "texture.json"
+    js.write_text(json.dumps(meta, indent=2))
+    return [npy, png, js]
+
+
+def texture_metrics(
+    texture: TextureMap, dataset_root: Path, path_xy: np.ndarray, radius_m: float = 20.0
+) -> dict[str, Any] | None:
+    """Colour error and coverage against the generator's true ground colour, if present.
+
+    Coverage: the share of road cells within ``radius_m`` of the path that got colour.
+    Colour error: mean absolute RGB difference (0-255) over the covered road cells.
+    """
+    gt_npy = dataset_root / "ground_truth_texture.npy"
+    gt_json = dataset_root / "ground_truth_texture.json"
+    mask_npy = dataset_root / "ground_truth_road_mask.npy"
+    if not (gt_npy.is_file() and gt_json.is_file()):
+        return None
+    truth = np.load(gt_npy)
+    meta = json.loads(gt_json.read_text())
+    road = np.load(mask_npy) if mask_npy.is_file() else np.ones(truth.shape[:2], bool)
+    res = float(meta["resolution"])
+    ox, oy = (float(v) for v in meta["origin"])
+    north_up = str(meta.get("row0", "")).startswith("north")
+    rows, cols = np.nonzero(road)
+    yi = (truth.shape[0] - 1 - rows) if north_up else rows
+    centres = np.column_stack([ox + (cols + 0.5) * res, oy + (yi + 0.5) * res])
+    near = _within(centres, path_xy, radius_m)
+    centres, rows, cols = centres[near], rows[near], cols[near]
+    sampled, covered = _sample_texture(texture, centres)
+    result: dict[str, Any] = {
+        "road_cells_near_path": int(centres.shape[0]),
+        "coverage": float(covered.mean()) if covered.size else 0.0,
+        "radius_m": radius_m,
+        "truth_resolution_m": res,
+    }
+    if covered.any():
+        diff = np.abs(sampled[covered] - truth[rows[covered], cols[covered]].astype(float))
+        result["colour_mae"] = float(diff.mean())
+        result["colour_mae_per_channel"] = [float(v) for v in diff.mean(axis=0)]
+    return result
+
+
+def _within(points: np.ndarray, path_xy: np.ndarray, radius: float) -> np.ndarray:
+    """Mask of points within ``radius`` of any path vertex (path thinned to radius / 4)."""
+    from scipy.spatial import cKDTree
+
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(path_xy, axis=0), axis=1) > 0])
+    tree = cKDTree(path_xy[keep][:: max(1, int(len(path_xy) / 20000))])
+    dist, _ = tree.query(points, distance_upper_bound=radius)
+    return np.isfinite(dist)
+
+
+def _sample_texture(texture: TextureMap, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) mean colour and (N,) covered mask of the texture cells under world points."""
+    cells = np.floor(xy / texture.resolution).astype(np.int64)
+    tiles = np.floor_divide(cells, texture.tile)
+    local = cells - tiles * texture.tile
+    out = np.zeros((xy.shape[0], 3))
+    covered = np.zeros(xy.shape[0], bool)
+    flat = tiles[:, 0] * (1 << 32) + tiles[:, 1]
+    order = np.argsort(flat, kind="stable")
+    for chunk in np.split(order, np.flatnonzero(np.diff(flat[order])) + 1):
+        if chunk.size == 0:
+            continue
+        key = (int(tiles[chunk[0], 0]), int(tiles[chunk[0], 1]))
+        if key not in texture.sums:
+            continue
+        idx = local[chunk, 0] * texture.tile + local[chunk, 1]
+        n = texture.counts[key][idx]
+        ok = n > 0
+        out[chunk[ok]] = texture.sums[key][idx[ok]] / n[ok, None]
+        covered[chunk[ok]] = True
+    return out, covered
