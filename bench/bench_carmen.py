@@ -1,0 +1,114 @@
+"""SLAM on real laser scans: the CARMEN logs of the Intel Research Lab and UT Austin ACES.
+
+Their poses are GMapping's corrected trajectory, a reference. Odometry is derived from it
+with stated errors (slam_core.odometry.DriftModel: distance scale error, gyro-like heading
+bias, distance noise, heading random walk), the engine runs on the real scans with that
+odometry, and the trajectory error (RMSE after SE(2) alignment, at the scan stamps) of SLAM
+and of the drifting odometry are printed for each log and seed.
+
+    .venv/bin/python bench/bench_carmen.py [--seeds 0 1 2] [--maps-out docs/img]
+
+Targets: SLAM RMSE < 0.3 m on both logs and < 10 % of dead reckoning's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from slam_core.calibration import Extrinsic
+from slam_core.config import RunParams
+from slam_core.engine import SlamEngine, SlamInputs
+from slam_core.io.carmen import read_carmen
+from slam_core.io.convert import LIDAR_HEIGHT_M, odometry_path
+from slam_core.metrics import trajectory_error
+from slam_core.odometry import DriftModel
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "carmen"
+DRIFT = DriftModel(scale_error=0.02, yaw_bias=0.002, distance_noise=0.02, yaw_noise=0.002)
+
+# Indoor laser logs: 5 cm cells, near returns kept, the 80 m "no return" already removed.
+PARAMS: dict[str, Any] = {
+    "particles": 100,
+    "resolution": 0.05,
+    "min_range": 0.1,
+    "max_range": 40.0,
+    "update_distance": 0.0,
+    "update_yaw": 0.0,
+}
+
+
+def run_log(name: str, seed: int, params: dict[str, Any]) -> dict[str, Any]:
+    log = read_carmen(SHARED / f"{name}-corrected.log.gz")
+    odometry = odometry_path(log, DRIFT, seed).trajectory
+    inputs = SlamInputs(
+        scan_t=log.scan_t,
+        ranges=log.ranges,
+        beam_angles=log.beam_angles,
+        lidar_extrinsic=Extrinsic(np.eye(3), np.array([log.laser_offset_x, 0.0, LIDAR_HEIGHT_M])),
+        odometry=odometry,
+    )
+    engine = SlamEngine(inputs, RunParams(**{**params, "seed": seed}))
+    began = time.perf_counter()
+    engine.run()
+    seconds = time.perf_counter() - began
+    trajectory, grid, stats = engine.result()
+    reference = log.reference
+    slam = trajectory_error(trajectory, reference)["aligned"]
+    dead = trajectory_error(engine.odometry_at_scans(), reference)["aligned"]
+    return {
+        "log": name,
+        "seed": seed,
+        "scans": int(log.scan_t.shape[0]),
+        "seconds": round(seconds, 2),
+        "slam_rmse": slam["rmse"],  # type: ignore[index]
+        "dead_reckoning_rmse": dead["rmse"],  # type: ignore[index]
+        "ratio": slam["rmse"] / dead["rmse"],  # type: ignore[index]
+        "resamples": stats.get("counters", {}).get("resamples"),
+        "engine": engine,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--logs", nargs="+", default=["intel", "aces"])
+    parser.add_argument("--maps-out", type=Path, default=None,
+                        help="write occupancy PNGs of the first seed here")
+    parser.add_argument("--params", type=json.loads, default={}, help="RunParams overrides (JSON)")
+    args = parser.parse_args()
+    params = {**PARAMS, **args.params}
+    print(f"drift model: {DRIFT}")
+    print(f"run parameters: {params}")
+    print(f"{'log':6} {'seed':>4} {'scans':>6} {'time s':>7} {'SLAM m':>8} {'DR m':>8} {'ratio':>7}")
+    rows = []
+    for name in args.logs:
+        for seed in args.seeds:
+            r = run_log(name, seed, params)
+            rows.append(r)
+            print(f"{name:6} {seed:4d} {r['scans']:6d} {r['seconds']:7.1f} {r['slam_rmse']:8.3f} "
+                  f"{r['dead_reckoning_rmse']:8.3f} {r['ratio']:7.3f}", flush=True)
+            if args.maps_out is not None and seed == args.seeds[0]:
+                from slam_core.artifacts import map_image
+                from slam_core.frames import write_png
+
+                args.maps_out.mkdir(parents=True, exist_ok=True)
+                traj, grid, _ = r["engine"].result()
+                write_png(args.maps_out / f"carmen_{name}.png",
+                          map_image(grid.to_dense(), {"path": traj.xy}))
+    for name in args.logs:
+        sel = [r for r in rows if r["log"] == name]
+        worst = max(r["slam_rmse"] for r in sel)
+        ratio = max(r["ratio"] for r in sel)
+        ok = worst < 0.3 and ratio < 0.1
+        print(f"{name}: worst SLAM RMSE {worst:.3f} m, worst ratio {ratio:.3f} "
+              f"-> {'meets' if ok else 'MISSES'} the target (< 0.3 m and < 10 % of DR)")
+
+
+if __name__ == "__main__":
+    main()
