@@ -105,7 +105,10 @@ def dead_reckon(
 
 
 def odometry_of(dataset: Dataset) -> Trajectory:
-    """Dead-reckoned trajectory of a loaded dataset, with its own calibration."""
+    """The dataset's odometry: its own (a log that stores poses), else dead reckoning
+    from encoders and gyro with its calibration. The one motion input of the engine."""
+    if dataset.odometry is not None:
+        return dataset.odometry
     cal = dataset.calibration
     return dead_reckon(
         dataset.encoder_t,

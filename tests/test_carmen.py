@@ -132,3 +132,17 @@ def test_drifted_conversion_matches_the_direct_drift(tmp_path: Path) -> None:
     assert np.linalg.norm(xy - direct.xy, axis=1).max() < 0.02
     # ... and it drifts: metres away from the reference by the end
     assert np.linalg.norm(direct.xy[-1] - read_carmen(src).reference.xy[-1]) > 1.0
+
+
+def test_open_dataset_takes_a_carmen_log_with_its_own_odometry(tmp_path: Path) -> None:
+    src = CARMEN / "aces-corrected.log.gz"
+    ds = open_dataset(src)
+    log = read_carmen(src)
+    assert ds.source_format == "carmen" and ds.n_beams == 180
+    assert np.array_equal(ds.lidar_t, log.scan_t)
+    assert odometry_of(ds) is ds.odometry and np.array_equal(ds.odometry.t_ns, log.odometry.t_ns)
+    assert ds.calibration.lidar.start_angle_deg == -90.0
+    # ... also as the one log in a folder
+    (tmp_path / "robot").mkdir()
+    (tmp_path / "robot" / "aces.log.gz").write_bytes(src.read_bytes())
+    assert open_dataset(tmp_path / "robot").lidar_ranges.shape == (440, 180)

@@ -13,6 +13,7 @@ import numpy as np
 from slam_core.calibration import Calibration
 from slam_core.errors import DatasetError
 from slam_core.io.archive import dataset_root, extract_archive, is_archive
+from slam_core.io.carmen import CarmenLog, is_carmen_log, read_carmen
 from slam_core.io.paramfiles import read_calibration
 from slam_core.io.sensors import check_finite, check_timestamps, read_csv_columns
 from slam_core.io.tum import read_tum
@@ -52,6 +53,10 @@ class Dataset:
     images: list[StereoPair] = field(default_factory=list)
     ground_truth: Trajectory | None = None
     warnings: list[str] = field(default_factory=list)
+    # Logs that carry odometry poses instead of wheel and gyro data (CARMEN) give it here;
+    # ``motion.odometry_of`` then uses it instead of dead reckoning.
+    odometry: Trajectory | None = None
+    source_format: str = "kaist"
 
     @property
     def n_beams(self) -> int:
@@ -59,8 +64,9 @@ class Dataset:
 
     @property
     def duration_s(self) -> float:
-        start = min(self.lidar_t[0], self.encoder_t[0], self.fog_t[0])
-        end = max(self.lidar_t[-1], self.encoder_t[-1], self.fog_t[-1])
+        stamps = [t for t in (self.lidar_t, self.encoder_t, self.fog_t) if t.size]
+        start = min(int(t[0]) for t in stamps)
+        end = max(int(t[-1]) for t in stamps)
         return float(end - start) / 1e9
 
     def beam_angles(self) -> np.ndarray:
@@ -167,8 +173,40 @@ def _extracted_copy(archive: Path) -> Path:
     return dataset_root(extract_archive(archive, tmp / "data"))
 
 
+def dataset_from_carmen(log: CarmenLog) -> Dataset:
+    """A CARMEN log as a dataset: its scans, a level lidar, and its own odometry poses.
+
+    No wheel or gyro rows: the motion is the log's ODOM lines (or, without them, the
+    odometry stored with each scan). The poses stored with the scans are not taken as
+    ground truth, since only "corrected" logs hold a reference there.
+    """
+    from slam_core.io.convert import carmen_calibration
+
+    odometry = log.odometry if len(log.odometry) >= 2 else log.scan_odometry_trajectory
+    empty_t = np.zeros(0, dtype=np.int64)
+    return Dataset(
+        root=log.path,
+        calibration=carmen_calibration(log),
+        lidar_t=log.scan_t,
+        lidar_ranges=log.ranges,
+        encoder_t=empty_t,
+        encoder_counts=np.zeros((0, 2), dtype=np.int64),
+        fog_t=empty_t,
+        fog_delta=np.zeros((0, 3)),
+        warnings=list(log.warnings),
+        odometry=odometry,
+        source_format="carmen",
+    )
+
+
+def _single_carmen_log(folder: Path) -> Path | None:
+    logs = [p for p in folder.iterdir() if p.is_file() and is_carmen_log(p)]
+    return logs[0] if len(logs) == 1 else None
+
+
 def open_dataset(path: str | Path, *, max_wheel_speed: float = DEFAULT_MAX_WHEEL_SPEED) -> Dataset:
-    """Load and validate a dataset from a folder, a zip or a tar(.gz) archive.
+    """Load and validate a dataset from a folder, a zip or a tar(.gz) archive, or a CARMEN
+    log (plain or gzip, or the one log in a folder or archive).
 
     Raises :class:`DatasetError` naming the file, line and field of the first problem.
     """
@@ -176,9 +214,14 @@ def open_dataset(path: str | Path, *, max_wheel_speed: float = DEFAULT_MAX_WHEEL
     if not path.exists():
         raise DatasetError("no such file or folder", file=path)
     if path.is_file() and not is_archive(path):
-        raise DatasetError("not a dataset folder, zip or tar archive", file=path)
+        if is_carmen_log(path):
+            return dataset_from_carmen(read_carmen(path))
+        raise DatasetError("not a dataset folder, zip or tar archive, nor a CARMEN log", file=path)
     root = _extracted_copy(path) if path.is_file() else path
     if not (root / "sensor_data").is_dir():
+        log = _single_carmen_log(root)
+        if log is not None:
+            return dataset_from_carmen(read_carmen(log))
         raise DatasetError("missing folder sensor_data/", file=root)
     calibration = read_calibration(root / "param")
     lidar_t, ranges = read_lidar(root / LIDAR_FILE)
@@ -225,8 +268,10 @@ def dataset_facts(ds: Dataset) -> dict[str, object]:
             "valid_return_fraction": round(float(valid.mean()), 4),
             "empty_scans": int((~valid.any(axis=1)).sum()),
         },
+        "format": ds.source_format,
         "encoder": {"rows": int(ds.encoder_t.shape[0]), "rate_hz": round(_rate(ds.encoder_t), 3)},
         "fog": {"rows": int(ds.fog_t.shape[0]), "rate_hz": round(_rate(ds.fog_t), 3)},
+        "odometry_source": "log odometry" if ds.odometry is not None else "encoders + gyro",
         "stereo_pairs": len(ds.images),
         "has_ground_truth": ds.ground_truth is not None,
         "odometry_path_length_m": round(
