@@ -25,7 +25,8 @@ def add_model_arguments(parser: argparse.ArgumentParser, model: type[Any]) -> No
         annotation = info.annotation
         origin = typing.get_origin(annotation)
         args = [a for a in typing.get_args(annotation) if a is not type(None)]
-        if origin in (typing.Union, types.UnionType) and len(args) == 1:
+        optional = origin in (typing.Union, types.UnionType) and len(args) == 1
+        if optional:
             annotation, origin = args[0], typing.get_origin(args[0])
             args = list(typing.get_args(annotation))
         help_text = (info.description or "") + f" (default: {info.default})"
@@ -38,17 +39,45 @@ def add_model_arguments(parser: argparse.ArgumentParser, model: type[Any]) -> No
                 flag, dest=name, choices=[str(a) for a in args], default=None, help=help_text
             )
         elif annotation in (int, float, str):
-            parser.add_argument(flag, dest=name, type=annotation, default=None, help=help_text)
+            kind = _or_none(annotation) if optional else annotation
+            extra = " ('none' to unset)" if optional else ""
+            parser.add_argument(flag, dest=name, type=kind, default=None, help=help_text + extra)
         else:  # tuples, lists: JSON on the command line
             parser.add_argument(
                 flag, dest=name, type=json.loads, default=None, help=help_text + " [JSON]"
             )
 
 
+_UNSET = object()
+
+
+def _or_none(kind: type[Any]) -> Any:
+    def parse(text: str) -> Any:
+        return _UNSET if text.lower() in ("none", "null") else kind(text)
+
+    parse.__name__ = kind.__name__
+    return parse
+
+
 def model_from_args(model: type[Any], args: argparse.Namespace) -> Any:
-    """Build the model from the options the user gave (the rest keep their defaults)."""
+    """Build the model from the options the user gave (the rest keep their defaults).
+
+    Validation errors become a ParameterError naming each field and its problem.
+    """
+    from pydantic import ValidationError
+
+    from slam_core.errors import ParameterError
+
     given = {n: getattr(args, n) for n in model.model_fields if getattr(args, n, None) is not None}
-    return model(**given)
+    given = {n: (None if v is _UNSET else v) for n, v in given.items()}
+    try:
+        return model(**given)
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"--{'.'.join(str(p) for p in e['loc']).replace('_', '-')}: {e['msg']}"
+            for e in exc.errors()
+        )
+        raise ParameterError(problems) from None
 
 
 # ---------------------------------------------------------------- commands
