@@ -84,15 +84,17 @@ def read_lidar(path: Path) -> tuple[np.ndarray, np.ndarray]:
     if n_columns < 2:
         raise DatasetError("needs a timestamp and at least one range per line", file=path, line=1)
     t_ns = columns[0]
-    ranges = np.empty((t_ns.shape[0], n_columns - 1), dtype=np.float32)
+    # Filling rows of the transpose is contiguous; one blocked transpose copy follows.
+    by_beam = np.empty((n_columns - 1, t_ns.shape[0]), dtype=np.float32)
     for i, column in enumerate(columns[1:]):
-        ranges[:, i] = column
+        by_beam[i] = column
     del columns
+    ranges = np.ascontiguousarray(by_beam.T)
+    del by_beam
     check_finite(ranges, path)
     check_timestamps(t_ns, path)
-    negative = np.argwhere(ranges < 0)
-    if negative.size:
-        row, col = negative[0]
+    if ranges.min(initial=0.0) < 0:
+        row, col = np.argwhere(ranges < 0)[0]
         raise DatasetError(
             f"range {ranges[row, col]} is negative",
             file=path,

@@ -80,7 +80,7 @@ def read_csv_columns(
     try:
         table = pacsv.read_csv(
             path,
-            read_options=pacsv.ReadOptions(column_names=names, block_size=16 << 20),
+            read_options=pacsv.ReadOptions(column_names=names, block_size=1 << 20),
             parse_options=pacsv.ParseOptions(delimiter=","),
             convert_options=pacsv.ConvertOptions(
                 column_types=types,
@@ -106,6 +106,10 @@ def read_csv_columns(
 
 def check_finite(values: np.ndarray, path: Path, first_column: int = 1) -> None:
     """Raise on the first NaN or inf of an (N,) or (N, K) array, naming line and column."""
+    # A sum is finite exactly when every value is (cheap on the good path); find the cell
+    # only when it is not.
+    if np.isfinite(values.sum(dtype=np.float64)):
+        return
     bad = ~np.isfinite(values)
     if bad.any():
         row, *col = np.argwhere(bad)[0]
