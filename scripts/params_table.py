@@ -37,6 +37,7 @@ def _rows(model: type[BaseModel], prefix: str = "") -> list[str]:
         default = info.get_default(call_default_factory=True)
         shown = f"{default:.6g}" if isinstance(default, float) else repr(default)
         kind = str(annotation).replace("typing.", "").replace("<class '", "").replace("'>", "")
+        kind = kind.replace("|", "or")
         desc = (info.description or "").replace("|", "\\|")
         rows.append(f"| `{prefix}{name}` | {kind} | `{shown}` | {_bounds(info)} | {desc} |")
     return rows
