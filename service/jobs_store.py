@@ -1,0 +1,260 @@
+"""Job records in Redis, the service's only database, and the per-job lock.
+
+A job is one Redis hash ``slam:job:<id>`` whose values are JSON, so the API (cancel) and
+a worker (progress) can each write their own fields without overwriting the other's.
+Jobs of a key are indexed in a sorted set by creation time. The lock ``slam:job:<id>:lock``
+holds a random token with a TTL that the running chunk's heartbeat keeps extending; it is
+released and extended only by its holder (compare-and-set in Lua).
+"""
+
+from __future__ import annotations
+
+import json
+import secrets
+import time
+from collections.abc import Iterable
+from datetime import UTC, datetime
+from enum import StrEnum
+from typing import Any, cast
+
+import redis
+from redis.backoff import ExponentialBackoff
+from redis.retry import Retry
+
+
+class JobState(StrEnum):
+    queued = "queued"
+    running = "running"
+    succeeded = "succeeded"
+    failed = "failed"
+    canceled = "canceled"
+
+
+ACTIVE_SET = "slam:jobs:active"
+ACTIVE_STATES = frozenset({JobState.queued, JobState.running})
+TERMINAL_STATES = frozenset({JobState.succeeded, JobState.failed, JobState.canceled})
+
+# The stages of a job, in order, and their share of the progress bar. A stage joins by
+# adding its name here and a step function in worker.stages (texture will sit between).
+DEFAULT_STAGES: tuple[str, ...] = ("slam", "render")
+STAGE_WEIGHTS: dict[str, float] = {"slam": 0.9, "texture": 0.05, "render": 0.05}
+
+
+def now_iso() -> str:
+    return datetime.now(UTC).isoformat(timespec="milliseconds")
+
+
+def redis_client(url: str, retries: int = 40) -> redis.Redis:
+    """A client that rides out a Redis restart: it retries on connection errors.
+
+    40 retries with backoff capped at 2 s wait about a minute (workers); the API uses
+    fewer, so a request fails with 503 in seconds rather than hanging.
+    """
+    return redis.Redis.from_url(
+        url,
+        decode_responses=True,
+        socket_timeout=10,
+        socket_connect_timeout=5,
+        health_check_interval=10,
+        retry=Retry(ExponentialBackoff(cap=2.0, base=0.05), retries=retries),
+        retry_on_error=[redis.ConnectionError, redis.TimeoutError],
+    )
+
+
+def new_id(prefix: str) -> str:
+    return f"{prefix}_{secrets.token_hex(8)}"
+
+
+def _encode(fields: dict[str, Any]) -> dict[Any, Any]:
+    return {k: json.dumps(v) for k, v in fields.items()}
+
+
+def _decode(raw: dict[str, str]) -> dict[str, Any]:
+    return {k: json.loads(v) for k, v in raw.items()}
+
+
+_EXTEND = """
+if redis.call('get', KEYS[1]) == ARGV[1] then
+  return redis.call('pexpire', KEYS[1], ARGV[2])
+end
+return 0
+"""
+_UPDATE_IF_EXISTS = """
+if redis.call('exists', KEYS[1]) == 1 then
+  redis.call('hset', KEYS[1], unpack(ARGV))
+  return 1
+end
+return 0
+"""
+_RAISE = """
+local current = redis.call('hget', KEYS[1], ARGV[1])
+if current and tonumber(current) < tonumber(ARGV[2]) then
+  redis.call('hset', KEYS[1], ARGV[1], ARGV[2])
+  return 1
+end
+return 0
+"""
+_RELEASE = """
+if redis.call('get', KEYS[1]) == ARGV[1] then
+  return redis.call('del', KEYS[1])
+end
+return 0
+"""
+
+
+class JobStore:
+    """Create, read, update and index job records."""
+
+    def __init__(self, client: redis.Redis) -> None:
+        self.r = client
+
+    @staticmethod
+    def key(job_id: str) -> str:
+        return f"slam:job:{job_id}"
+
+    @staticmethod
+    def owner_index(owner: str) -> str:
+        return f"slam:jobs:owner:{owner}"
+
+    @staticmethod
+    def dataset_index(dataset_id: str) -> str:
+        return f"slam:dataset:{dataset_id}:jobs"
+
+    def create(
+        self,
+        *,
+        owner: str,
+        dataset_id: str,
+        params: dict[str, Any],
+        chunk_scans: int,
+        stages: Iterable[str] = DEFAULT_STAGES,
+    ) -> dict[str, Any]:
+        job_id = new_id("job")
+        stamp = now_iso()
+        record: dict[str, Any] = {
+            "id": job_id,
+            "owner": owner,
+            "dataset_id": dataset_id,
+            "params": params,
+            "chunk_scans": chunk_scans,
+            "stages": list(stages),
+            "state": JobState.queued.value,
+            "stage": None,
+            "cancel_requested": False,
+            "progress": 0.0,
+            "scans_done": 0,
+            "scans_total": None,
+            "chunks_done": 0,
+            "chunks_total": None,
+            "steps_done": 0,
+            "stage_step0": 0,
+            "enqueued_step": 0,
+            "compute_s": 0.0,
+            "eta_s": None,
+            "created_at": stamp,
+            "started_at": None,
+            "updated_at": stamp,
+            "finished_at": None,
+            "error": None,
+            "artifacts": [],
+        }
+        pipe = self.r.pipeline()
+        pipe.hset(self.key(job_id), mapping=_encode(record))
+        pipe.zadd(self.owner_index(owner), {job_id: time.time()})
+        pipe.sadd(self.dataset_index(dataset_id), job_id)
+        pipe.sadd(ACTIVE_SET, job_id)
+        pipe.execute()
+        return record
+
+    def get(self, job_id: str) -> dict[str, Any] | None:
+        raw = cast(dict[str, str], self.r.hgetall(self.key(job_id)))
+        return _decode(raw) if raw else None
+
+    def update(self, job_id: str, **fields: Any) -> None:
+        """Set ``fields`` (and ``updated_at``) on an existing job; a deleted job stays gone."""
+        fields.setdefault("updated_at", now_iso())
+        key = self.key(job_id)
+        # HSET on a missing key would resurrect a deleted job with a few fields only.
+        args: list[str] = []
+        for k, v in _encode(fields).items():
+            args += [k, v]
+        self.r.eval(_UPDATE_IF_EXISTS, 1, key, *args)
+        if fields.get("state") in TERMINAL_STATES:
+            self.r.srem(ACTIVE_SET, job_id)
+
+    def active_ids(self) -> list[str]:
+        """Jobs not yet finished (what the stall sweeper looks at)."""
+        return sorted(cast(set[str], self.r.smembers(ACTIVE_SET)))
+
+    def forget_active(self, job_id: str) -> None:
+        self.r.srem(ACTIVE_SET, job_id)
+
+    def raise_counter(self, job_id: str, name: str, value: int) -> None:
+        """Set an integer field to ``value`` unless it is already larger."""
+        self.r.eval(_RAISE, 1, self.key(job_id), name, value)
+
+    def for_owner(self, owner: str, state: str | None = None) -> list[dict[str, Any]]:
+        """The key's jobs, newest first, optionally only those in ``state``."""
+        ids = cast(list[str], self.r.zrevrange(self.owner_index(owner), 0, -1))
+        pipe = self.r.pipeline()
+        for job_id in ids:
+            pipe.hgetall(self.key(job_id))
+        jobs = [_decode(raw) for raw in pipe.execute() if raw]
+        return [j for j in jobs if state is None or j["state"] == state]
+
+    def jobs_of_dataset(self, dataset_id: str) -> list[dict[str, Any]]:
+        ids = cast(set[str], self.r.smembers(self.dataset_index(dataset_id)))
+        return [j for j in (self.get(i) for i in sorted(ids)) if j is not None]
+
+    def delete(self, job: dict[str, Any]) -> None:
+        pipe = self.r.pipeline()
+        pipe.delete(self.key(job["id"]), self.chunk_log_key(job["id"]))
+        pipe.zrem(self.owner_index(job["owner"]), job["id"])
+        pipe.srem(self.dataset_index(job["dataset_id"]), job["id"])
+        pipe.srem(ACTIVE_SET, job["id"])
+        pipe.execute()
+
+    # --- the chunk log: one entry per chunk actually committed, for audit and tests ------
+    @staticmethod
+    def chunk_log_key(job_id: str) -> str:
+        return f"slam:job:{job_id}:chunks"
+
+    def log_chunk(self, job_id: str, entry: dict[str, Any]) -> None:
+        self.r.rpush(self.chunk_log_key(job_id), json.dumps(entry))
+
+    def chunk_log(self, job_id: str) -> list[dict[str, Any]]:
+        raw = cast(list[str], self.r.lrange(self.chunk_log_key(job_id), 0, -1))
+        return [json.loads(x) for x in raw]
+
+    # --- the per-job lock --------------------------------------------------------------
+    @staticmethod
+    def lock_key(job_id: str) -> str:
+        return f"slam:job:{job_id}:lock"
+
+    def acquire_lock(self, job_id: str, ttl_s: float) -> str | None:
+        token = secrets.token_hex(16)
+        ok = self.r.set(self.lock_key(job_id), token, nx=True, px=int(ttl_s * 1000))
+        return token if ok else None
+
+    def extend_lock(self, job_id: str, token: str, ttl_s: float) -> bool:
+        return bool(self.r.eval(_EXTEND, 1, self.lock_key(job_id), token, int(ttl_s * 1000)))
+
+    def release_lock(self, job_id: str, token: str) -> None:
+        self.r.eval(_RELEASE, 1, self.lock_key(job_id), token)
+
+    def holds_lock(self, job_id: str, token: str) -> bool:
+        return self.r.get(self.lock_key(job_id)) == token
+
+    def is_locked(self, job_id: str) -> bool:
+        return bool(self.r.exists(self.lock_key(job_id)))
+
+
+def overall_progress(stages: list[str], stage: str | None, stage_fraction: float) -> float:
+    """Percent done over all stages, each weighted by ``STAGE_WEIGHTS``."""
+    weights = [STAGE_WEIGHTS.get(s, 0.05) for s in stages]
+    total = sum(weights) or 1.0
+    if stage is None or stage not in stages:
+        return 0.0
+    i = stages.index(stage)
+    done = sum(weights[:i]) + weights[i] * min(max(stage_fraction, 0.0), 1.0)
+    return round(100.0 * done / total, 2)

@@ -1,0 +1,96 @@
+"""The FastAPI application factory: ``uvicorn --factory service.main:create_app``."""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+import redis
+from fastapi import FastAPI, Request, status
+from fastapi.responses import JSONResponse
+from starlette.types import ASGIApp, Receive, Scope, Send
+
+from service.jobs_store import redis_client
+from service.queue import TaskQueue
+from service.routes import datasets, health, jobs
+from service.settings import Settings, get_settings
+from service.storage import Storage, StorageError
+
+
+class HeaderLimitMiddleware:
+    """Refuse request heads larger than ``max_bytes`` with 431, before any route runs.
+
+    The HTTP server has its own limit (uvicorn's h11 stops at 16 KiB); this one holds
+    whichever server runs the app.
+    """
+
+    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http":
+            size = sum(len(k) + len(v) + 4 for k, v in scope.get("headers", []))
+            size += len(scope.get("raw_path") or b"") + len(scope.get("query_string") or b"")
+            if size > self.max_bytes:
+                response = JSONResponse(
+                    {"detail": f"request head of {size} bytes exceeds {self.max_bytes} bytes"},
+                    status_code=status.HTTP_431_REQUEST_HEADER_FIELDS_TOO_LARGE,
+                )
+                await response(scope, receive, send)
+                return
+        await self.app(scope, receive, send)
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """Build the app; ``settings`` defaults to :func:`get_settings` (the environment)."""
+    settings = settings or get_settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        storage = Storage(settings.storage_root)
+        storage.ensure_layout()
+        storage.sweep("tmp", max_age_s=24 * 3600)
+        storage.sweep("uploads", max_age_s=settings.upload_ttl_s)
+        app.state.redis = redis_client(settings.redis_url, retries=8)
+        # Readiness answers at once: no retries, short timeouts.
+        app.state.redis_probe = redis.Redis.from_url(
+            settings.redis_url, socket_timeout=1, socket_connect_timeout=1
+        )
+        app.state.queue = TaskQueue.from_settings(settings)
+        try:
+            yield
+        finally:
+            app.state.queue.close()
+            app.state.redis.close()
+            app.state.redis_probe.close()
+
+    app = FastAPI(
+        title="SLAM batch service",
+        version="1.0.0",
+        description=(
+            "Upload a driving log, run particle-filter SLAM on it in the background, "
+            "download the map, trajectories and video. Authenticate with "
+            "`Authorization: Bearer <key>`."
+        ),
+        lifespan=lifespan,
+    )
+    app.dependency_overrides[get_settings] = lambda: settings
+    app.add_middleware(HeaderLimitMiddleware, max_bytes=settings.max_header_bytes)
+
+    @app.exception_handler(StorageError)
+    async def _storage_error(request: Request, exc: StorageError) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=status.HTTP_400_BAD_REQUEST)
+
+    @app.exception_handler(redis.ConnectionError)
+    async def _redis_down(request: Request, exc: redis.ConnectionError) -> JSONResponse:
+        return JSONResponse(
+            {"detail": "job database unreachable, retry shortly"},
+            status_code=status.HTTP_503_SERVICE_UNAVAILABLE,
+            headers={"Retry-After": "5"},
+        )
+
+    app.include_router(health.router)
+    app.include_router(datasets.router)
+    app.include_router(jobs.router)
+    return app

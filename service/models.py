@@ -1,0 +1,124 @@
+"""Request and response bodies of the HTTP API, named by role."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from service.jobs_store import JobState
+from slam_core.config import RunParams
+
+ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
+
+
+class Message(BaseModel):
+    detail: str
+
+
+class Health(BaseModel):
+    status: str
+    checks: dict[str, str] = Field(default_factory=dict)
+
+
+# --- datasets ----------------------------------------------------------------------------
+class Extent(BaseModel):
+    x: list[float] = Field(description="[min, max] of the dead-reckoned x (m).")
+    y: list[float] = Field(description="[min, max] of the dead-reckoned y (m).")
+
+
+class DatasetFacts(BaseModel):
+    scans: int
+    beams: int
+    lidar_rate_hz: float
+    duration_s: float
+    images: int = Field(description="Stereo pairs.")
+    has_ground_truth: bool
+    path_length_m: float
+    extent: Extent
+    warnings: list[str] = Field(default_factory=list)
+
+
+class DatasetPublic(BaseModel):
+    id: str
+    name: str
+    sha256: str
+    size_bytes: int
+    format: str
+    created_at: datetime
+    facts: DatasetFacts
+
+
+class DatasetList(BaseModel):
+    data: list[DatasetPublic]
+    count: int = Field(description="All matching, not only this page.")
+
+
+class UploadCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field("dataset", min_length=1, max_length=200)
+    size: int = Field(gt=0, description="Total bytes of the archive.")
+    sha256: str | None = Field(
+        None, pattern=r"^[0-9a-f]{64}$", description="Checked at commit when given."
+    )
+
+
+class UploadPublic(BaseModel):
+    id: str
+    name: str
+    size: int
+    offset: int = Field(description="Bytes received so far: send the next part from here.")
+    sha256: str | None
+    max_part_bytes: int
+    created_at: datetime
+
+
+# --- jobs --------------------------------------------------------------------------------
+class JobCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    dataset_id: str = Field(pattern=ID_PATTERN)
+    params: RunParams = Field(default_factory=RunParams)
+    chunk_scans: int | None = Field(
+        None, ge=1, description="Scans per chunk task (server default when omitted)."
+    )
+
+
+class JobPublic(BaseModel):
+    id: str
+    dataset_id: str
+    state: JobState
+    stage: str | None
+    stages: list[str]
+    progress: float = Field(description="Percent of the whole job.")
+    scans_done: int
+    scans_total: int | None
+    chunks_done: int
+    chunks_total: int | None
+    cancel_requested: bool
+    created_at: datetime
+    started_at: datetime | None
+    updated_at: datetime
+    finished_at: datetime | None
+    eta_s: float | None = Field(description="Estimated seconds left.")
+    error: str | None
+    params: dict[str, Any]
+
+
+class JobList(BaseModel):
+    data: list[JobPublic]
+    count: int = Field(description="All matching, not only this page.")
+
+
+class ArtifactPublic(BaseModel):
+    name: str
+    size: int
+    media_type: str
+    sha256: str
+
+
+class ArtifactList(BaseModel):
+    data: list[ArtifactPublic]
+    count: int

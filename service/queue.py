@@ -1,0 +1,67 @@
+"""Enqueueing work by task name: the API never imports the worker's task code or the engine.
+
+Messages carry a job id and a step number, never arrays.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from celery import Celery
+
+from service.settings import Settings
+
+# Task names, shared by the API (which sends) and worker.tasks (which registers them).
+RUN_CHUNK = "slam.run_chunk"
+RENDER = "slam.render"
+TEXTURE_CHUNK = "slam.texture_chunk"
+
+STAGE_TASKS: dict[str, str] = {"slam": RUN_CHUNK, "texture": TEXTURE_CHUNK, "render": RENDER}
+
+
+def celery_config(settings: Settings) -> dict[str, Any]:
+    """Broker settings shared by the API's producer and the worker app."""
+    return {
+        "broker_url": settings.redis_url,
+        "broker_transport_options": {
+            "visibility_timeout": settings.visibility_timeout_s,
+            "unacked_restore_interval": settings.restore_interval_s,
+            "unacked_restore_throttle": settings.restore_throttle,
+        },
+        # Ride out a Redis restart while sending the next step.
+        "task_publish_retry_policy": {
+            "max_retries": 60,
+            "interval_start": 0.1,
+            "interval_step": 0.5,
+            "interval_max": 2.0,
+        },
+        "broker_connection_retry_on_startup": True,
+        "broker_connection_max_retries": None,
+        "task_default_queue": settings.queue_name,
+        "task_serializer": "json",
+        "accept_content": ["json"],
+        "task_ignore_result": True,
+        "result_backend": None,
+    }
+
+
+class TaskQueue:
+    """Sends job steps to the workers through the broker."""
+
+    def __init__(self, app: Celery, queue: str) -> None:
+        self.app = app
+        self.queue = queue
+
+    @classmethod
+    def from_settings(cls, settings: Settings) -> TaskQueue:
+        app = Celery("slam-producer")
+        app.conf.update(celery_config(settings))
+        return cls(app, settings.queue_name)
+
+    def send_step(self, stage: str, job_id: str, step: int, countdown: float | None = None) -> None:
+        self.app.send_task(
+            STAGE_TASKS[stage], args=[job_id, step], queue=self.queue, countdown=countdown
+        )
+
+    def close(self) -> None:
+        self.app.close()

@@ -1,0 +1,423 @@
+"""Datasets: streamed and resumable (chunked) uploads, listing, facts, deletion."""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+from pathlib import Path
+from typing import Annotated, Any
+
+from fastapi import APIRouter, HTTPException, Query, Request, Response, status
+from fastapi import Path as PathParam
+from starlette.concurrency import run_in_threadpool
+from starlette.requests import ClientDisconnect
+
+from service.datasets_store import DatasetStore, UploadStore
+from service.deps import (
+    CurrentOwner,
+    DatasetStoreDep,
+    JobStoreDep,
+    SettingsDep,
+    StorageDep,
+    UploadStoreDep,
+)
+from service.ingest import IngestError, ingest_archive
+from service.jobs_store import ACTIVE_STATES
+from service.models import (
+    ID_PATTERN,
+    DatasetList,
+    DatasetPublic,
+    Message,
+    UploadCreate,
+    UploadPublic,
+)
+from service.settings import Settings
+from service.storage import Storage, sha256_file
+
+router = APIRouter(prefix="/v1/datasets", tags=["datasets"])
+
+DatasetId = Annotated[str, PathParam(pattern=ID_PATTERN, description="A dataset id.")]
+UploadId = Annotated[str, PathParam(pattern=ID_PATTERN, description="An upload id.")]
+NameQuery = Annotated[str, Query(min_length=1, max_length=200, description="A label.")]
+
+_ARCHIVE_BODY: dict[str, Any] = {
+    "requestBody": {
+        "required": True,
+        "description": "The archive bytes (zip or tar.gz), streamed.",
+        "content": {"application/octet-stream": {"schema": {"type": "string", "format": "binary"}}},
+    }
+}
+_ERRORS: dict[int | str, dict[str, Any]] = {
+    400: {"model": Message},
+    401: {"model": Message},
+    404: {"model": Message},
+    409: {"model": Message},
+    413: {"model": Message},
+}
+
+
+def _declared_length(request: Request) -> int | None:
+    raw = request.headers.get("content-length")
+    if raw is None:
+        return None
+    try:
+        value = int(raw)
+    except ValueError:
+        raise HTTPException(status.HTTP_400_BAD_REQUEST, "Content-Length is not a number") from None
+    if value < 0:
+        raise HTTPException(status.HTTP_400_BAD_REQUEST, "Content-Length is negative")
+    return value
+
+
+async def _receive_to(request: Request, path: Path, *, limit: int, append: bool) -> tuple[int, str]:
+    """Stream the body into ``path``; return (bytes written, sha256 of those bytes).
+
+    Memory stays at one network chunk whatever the size; past ``limit`` bytes the request is
+    refused with 413. A broken connection leaves what arrived (the resume point).
+    """
+    digest = hashlib.sha256()
+    written = 0
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("ab" if append else "xb") as out:
+        try:
+            async for chunk in request.stream():
+                if not chunk:
+                    continue
+                written += len(chunk)
+                if written > limit:
+                    raise HTTPException(
+                        status.HTTP_413_REQUEST_ENTITY_TOO_LARGE,
+                        f"body exceeds the limit of {limit} bytes",
+                    )
+                digest.update(chunk)
+                out.write(chunk)
+        finally:
+            out.flush()
+    return written, digest.hexdigest()
+
+
+def _public_dataset(record: dict[str, Any]) -> DatasetPublic:
+    return DatasetPublic.model_validate(record)
+
+
+def _owned_dataset(datasets: DatasetStore, dataset_id: str, owner: str) -> dict[str, Any]:
+    record = datasets.get(dataset_id)
+    if record is None or record["owner"] != owner:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no dataset {dataset_id}")
+    return record
+
+
+async def _ingest(
+    archive: Path,
+    *,
+    owner: str,
+    name: str,
+    sha256: str,
+    size: int,
+    settings: Settings,
+    storage: Storage,
+    datasets: DatasetStore,
+) -> DatasetPublic:
+    try:
+        record = await run_in_threadpool(
+            ingest_archive,
+            archive=archive,
+            owner=owner,
+            name=name,
+            sha256=sha256,
+            size=size,
+            settings=settings,
+            storage=storage,
+            datasets=datasets,
+        )
+    except IngestError as exc:
+        raise HTTPException(exc.status, exc.message) from exc
+    return _public_dataset(record)
+
+
+@router.post(
+    "",
+    status_code=status.HTTP_201_CREATED,
+    response_model=DatasetPublic,
+    responses={**_ERRORS, 422: {"model": Message}},
+    openapi_extra=_ARCHIVE_BODY,
+    summary="Upload a dataset archive in one streamed request",
+)
+async def upload_dataset(
+    request: Request,
+    owner: CurrentOwner,
+    settings: SettingsDep,
+    storage: StorageDep,
+    datasets: DatasetStoreDep,
+    name: NameQuery = "dataset",
+) -> DatasetPublic:
+    declared = _declared_length(request)
+    if declared is not None and declared > settings.max_upload_bytes:
+        raise HTTPException(
+            status.HTTP_413_REQUEST_ENTITY_TOO_LARGE,
+            f"archive of {declared} bytes exceeds the limit of {settings.max_upload_bytes} bytes",
+        )
+    archive = storage.temp_path("upload")
+    try:
+        size, sha256 = await _receive_to(
+            request, archive, limit=settings.max_upload_bytes, append=False
+        )
+    except ClientDisconnect:
+        archive.unlink(missing_ok=True)
+        raise HTTPException(status.HTTP_400_BAD_REQUEST, "upload interrupted") from None
+    except BaseException:
+        archive.unlink(missing_ok=True)
+        raise
+    if size == 0:
+        archive.unlink(missing_ok=True)
+        raise HTTPException(
+            status.HTTP_422_UNPROCESSABLE_CONTENT, "empty body: send the archive bytes"
+        )
+    return await _ingest(
+        archive,
+        owner=owner,
+        name=name,
+        sha256=sha256,
+        size=size,
+        settings=settings,
+        storage=storage,
+        datasets=datasets,
+    )
+
+
+# --- resumable uploads: init, parts at an offset, commit ----------------------------------
+def _public_upload(record: dict[str, Any], offset: int, settings: Settings) -> UploadPublic:
+    return UploadPublic.model_validate(
+        {**record, "offset": offset, "max_part_bytes": settings.max_part_bytes}
+    )
+
+
+def _owned_upload(uploads: UploadStore, upload_id: str, owner: str) -> dict[str, Any]:
+    record = uploads.get(upload_id)
+    if record is None or record["owner"] != owner:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no upload {upload_id}")
+    return record
+
+
+def _offset(storage: Storage, upload_id: str) -> int:
+    path = storage.upload_path(upload_id)
+    return path.stat().st_size if path.exists() else 0
+
+
+@router.post(
+    "/uploads",
+    status_code=status.HTTP_201_CREATED,
+    response_model=UploadPublic,
+    responses=_ERRORS,
+    summary="Start a resumable upload",
+)
+def create_upload(
+    body: UploadCreate,
+    owner: CurrentOwner,
+    settings: SettingsDep,
+    storage: StorageDep,
+    uploads: UploadStoreDep,
+) -> UploadPublic:
+    if body.size > settings.max_upload_bytes:
+        raise HTTPException(
+            status.HTTP_413_REQUEST_ENTITY_TOO_LARGE,
+            f"archive of {body.size} bytes exceeds the limit of {settings.max_upload_bytes} bytes",
+        )
+    # Parts of uploads abandoned longer than their record lives are of no use to anyone.
+    storage.sweep("uploads", max_age_s=settings.upload_ttl_s)
+    record = uploads.create(owner=owner, name=body.name, size=body.size, sha256=body.sha256)
+    path = storage.upload_path(record["id"])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.touch()
+    return _public_upload(record, 0, settings)
+
+
+@router.get(
+    "/uploads/{upload_id}",
+    response_model=UploadPublic,
+    responses=_ERRORS,
+    summary="Where a resumable upload stands (its offset)",
+)
+def get_upload(
+    upload_id: UploadId,
+    owner: CurrentOwner,
+    settings: SettingsDep,
+    storage: StorageDep,
+    uploads: UploadStoreDep,
+) -> UploadPublic:
+    record = _owned_upload(uploads, upload_id, owner)
+    return _public_upload(record, _offset(storage, upload_id), settings)
+
+
+@router.put(
+    "/uploads/{upload_id}/parts",
+    response_model=UploadPublic,
+    responses=_ERRORS,
+    openapi_extra=_ARCHIVE_BODY,
+    summary="Append the next part of a resumable upload at `offset`",
+)
+async def upload_part(
+    upload_id: UploadId,
+    request: Request,
+    owner: CurrentOwner,
+    settings: SettingsDep,
+    storage: StorageDep,
+    uploads: UploadStoreDep,
+    offset: Annotated[int, Query(ge=0, description="Must equal the bytes received so far.")],
+) -> UploadPublic:
+    record = _owned_upload(uploads, upload_id, owner)
+    if record.get("dataset_id"):
+        raise HTTPException(
+            status.HTTP_409_CONFLICT, f"upload already committed as {record['dataset_id']}"
+        )
+    if not uploads.try_lock(upload_id):
+        raise HTTPException(
+            status.HTTP_409_CONFLICT, "another part of this upload is being received; retry"
+        )
+    try:
+        current = _offset(storage, upload_id)
+        if offset != current:
+            raise HTTPException(
+                status.HTTP_409_CONFLICT,
+                f"offset {offset} does not match the {current} bytes received; resume at {current}",
+            )
+        limit = min(settings.max_part_bytes, record["size"] - current)
+        declared = _declared_length(request)
+        if declared is not None and declared > limit:
+            raise HTTPException(
+                status.HTTP_413_REQUEST_ENTITY_TOO_LARGE,
+                f"part of {declared} bytes exceeds what is allowed here ({limit} bytes: the part "
+                f"limit or the rest of the declared size)",
+            )
+        # On a broken connection what arrived stays; the client asks the offset and resumes.
+        with contextlib.suppress(ClientDisconnect):
+            await _receive_to(request, storage.upload_path(upload_id), limit=limit, append=True)
+        uploads.touch(upload_id)
+        return _public_upload(record, _offset(storage, upload_id), settings)
+    finally:
+        uploads.unlock(upload_id)
+
+
+@router.post(
+    "/uploads/{upload_id}/commit",
+    status_code=status.HTTP_201_CREATED,
+    response_model=DatasetPublic,
+    responses={**_ERRORS, 422: {"model": Message}},
+    summary="Finish a resumable upload: check, unpack, validate and register the dataset",
+)
+async def commit_upload(
+    upload_id: UploadId,
+    owner: CurrentOwner,
+    settings: SettingsDep,
+    storage: StorageDep,
+    uploads: UploadStoreDep,
+    datasets: DatasetStoreDep,
+) -> DatasetPublic:
+    record = _owned_upload(uploads, upload_id, owner)
+    # Held through unpacking and validation, so a retried commit waits rather than racing.
+    if not uploads.try_lock(upload_id, ttl_s=3 * 3600):
+        raise HTTPException(
+            status.HTTP_409_CONFLICT, "this upload is busy (a part arriving or a commit running)"
+        )
+    try:
+        if record.get("dataset_id"):
+            # A retried commit (the answer to the first was lost): same dataset again.
+            return _public_dataset(_owned_dataset(datasets, record["dataset_id"], owner))
+        path = storage.upload_path(upload_id)
+        received = _offset(storage, upload_id)
+        if received != record["size"]:
+            raise HTTPException(
+                status.HTTP_409_CONFLICT,
+                f"upload incomplete: {received} of {record['size']} bytes received",
+            )
+        sha256 = await run_in_threadpool(sha256_file, path)
+        if record["sha256"] is not None and sha256 != record["sha256"]:
+            storage.remove(path)
+            uploads.delete(upload_id)
+            raise HTTPException(
+                status.HTTP_422_UNPROCESSABLE_CONTENT,
+                f"checksum mismatch: received sha256 {sha256}, declared {record['sha256']}; "
+                "the upload was discarded, start again",
+            )
+        archive = storage.temp_path("upload")
+        path.rename(archive)
+        try:
+            dataset = await _ingest(
+                archive,
+                owner=owner,
+                name=record["name"],
+                sha256=sha256,
+                size=received,
+                settings=settings,
+                storage=storage,
+                datasets=datasets,
+            )
+        except HTTPException:
+            uploads.delete(upload_id)
+            raise
+        uploads.mark_committed(upload_id, dataset.id)
+        return dataset
+    finally:
+        uploads.unlock(upload_id)
+
+
+@router.delete(
+    "/uploads/{upload_id}",
+    status_code=status.HTTP_204_NO_CONTENT,
+    responses=_ERRORS,
+    summary="Abandon a resumable upload",
+)
+def delete_upload(
+    upload_id: UploadId, owner: CurrentOwner, storage: StorageDep, uploads: UploadStoreDep
+) -> Response:
+    _owned_upload(uploads, upload_id, owner)
+    storage.remove(storage.upload_path(upload_id))
+    uploads.delete(upload_id)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+# --- registered datasets ------------------------------------------------------------------
+@router.get("", response_model=DatasetList, responses=_ERRORS, summary="Datasets of this key")
+def list_datasets(
+    owner: CurrentOwner,
+    datasets: DatasetStoreDep,
+    skip: Annotated[int, Query(ge=0, description="Leave out the newest `skip`.")] = 0,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+) -> DatasetList:
+    records = datasets.for_owner(owner)
+    data = [_public_dataset(r) for r in records[skip : skip + limit]]
+    return DatasetList(data=data, count=len(records))
+
+
+@router.get(
+    "/{dataset_id}", response_model=DatasetPublic, responses=_ERRORS, summary="A dataset's facts"
+)
+def get_dataset(
+    dataset_id: DatasetId, owner: CurrentOwner, datasets: DatasetStoreDep
+) -> DatasetPublic:
+    return _public_dataset(_owned_dataset(datasets, dataset_id, owner))
+
+
+@router.delete(
+    "/{dataset_id}",
+    status_code=status.HTTP_204_NO_CONTENT,
+    responses=_ERRORS,
+    summary="Delete a dataset that no active job uses",
+)
+def delete_dataset(
+    dataset_id: DatasetId,
+    owner: CurrentOwner,
+    storage: StorageDep,
+    datasets: DatasetStoreDep,
+    jobs: JobStoreDep,
+) -> Response:
+    record = _owned_dataset(datasets, dataset_id, owner)
+    active = [j["id"] for j in jobs.jobs_of_dataset(dataset_id) if j["state"] in ACTIVE_STATES]
+    if active:
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            f"dataset is used by active job(s) {', '.join(active)}; cancel them first",
+        )
+    datasets.delete(record)
+    storage.remove(storage.dataset_dir(dataset_id))
+    return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -1,0 +1,211 @@
+"""Jobs: create (enqueue), list, status, cancel, delete, artefacts and the live preview."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, HTTPException, Query, Response, status
+from fastapi import Path as PathParam
+from fastapi.responses import FileResponse
+
+from service.deps import (
+    CurrentOwner,
+    DatasetStoreDep,
+    JobStoreDep,
+    QueueDep,
+    SettingsDep,
+    StorageDep,
+)
+from service.jobs_store import ACTIVE_STATES, TERMINAL_STATES, JobState, JobStore, now_iso
+from service.models import (
+    ID_PATTERN,
+    ArtifactList,
+    ArtifactPublic,
+    JobCreate,
+    JobList,
+    JobPublic,
+    Message,
+)
+from service.storage import is_safe_name
+
+router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
+
+JobId = Annotated[str, PathParam(pattern=ID_PATTERN, description="A job id.")]
+_ERRORS: dict[int | str, dict[str, Any]] = {
+    400: {"model": Message},
+    401: {"model": Message},
+    404: {"model": Message},
+    409: {"model": Message},
+}
+
+
+def _public(job: dict[str, Any]) -> JobPublic:
+    return JobPublic.model_validate(job)
+
+
+def _owned(jobs: JobStore, job_id: str, owner: str) -> dict[str, Any]:
+    job = jobs.get(job_id)
+    if job is None or job.get("owner") != owner:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no job {job_id}")
+    return job
+
+
+@router.post(
+    "",
+    status_code=status.HTTP_201_CREATED,
+    response_model=JobPublic,
+    responses={**_ERRORS, 422: {"description": "Invalid parameters (field and reason)"}},
+    summary="Start a SLAM job on a dataset",
+)
+def create_job(
+    body: JobCreate,
+    owner: CurrentOwner,
+    settings: SettingsDep,
+    jobs: JobStoreDep,
+    datasets: DatasetStoreDep,
+    queue: QueueDep,
+) -> JobPublic:
+    dataset = datasets.get(body.dataset_id)
+    if dataset is None or dataset["owner"] != owner:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no dataset {body.dataset_id}")
+    chunk_scans = body.chunk_scans or settings.chunk_scans
+    if chunk_scans > settings.max_chunk_scans:
+        raise HTTPException(
+            status.HTTP_422_UNPROCESSABLE_CONTENT,
+            f"chunk_scans: must be at most {settings.max_chunk_scans}, got {chunk_scans}",
+        )
+    job = jobs.create(
+        owner=owner,
+        dataset_id=body.dataset_id,
+        # Only what the client set: defaults are the worker's, so a job queued before an
+        # upgrade that renames or drops a default still runs.
+        params=body.params.model_dump(mode="json", exclude_unset=True),
+        chunk_scans=chunk_scans,
+    )
+    queue.send_step(job["stages"][0], job["id"], 0)
+    return _public(job)
+
+
+@router.get("", response_model=JobList, responses=_ERRORS, summary="Jobs of this key")
+def list_jobs(
+    owner: CurrentOwner,
+    jobs: JobStoreDep,
+    state: Annotated[JobState | None, Query(description="Only jobs in this state.")] = None,
+    skip: Annotated[int, Query(ge=0, description="Leave out the newest `skip` jobs.")] = 0,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+) -> JobList:
+    matching = jobs.for_owner(owner, state.value if state else None)
+    data = [_public(j) for j in matching[skip : skip + limit]]
+    return JobList(data=data, count=len(matching))
+
+
+@router.get("/{job_id}", response_model=JobPublic, responses=_ERRORS, summary="A job's status")
+def get_job(job_id: JobId, owner: CurrentOwner, jobs: JobStoreDep) -> JobPublic:
+    return _public(_owned(jobs, job_id, owner))
+
+
+@router.post(
+    "/{job_id}/cancel",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=JobPublic,
+    responses=_ERRORS,
+    summary="Cancel a job (a running one stops after its current chunk)",
+)
+def cancel_job(
+    job_id: JobId, owner: CurrentOwner, settings: SettingsDep, jobs: JobStoreDep
+) -> JobPublic:
+    job = _owned(jobs, job_id, owner)
+    if job["state"] in TERMINAL_STATES:
+        raise HTTPException(status.HTTP_409_CONFLICT, f"job {job_id} already {job['state']}")
+    jobs.update(job_id, cancel_requested=True)
+    # A job no chunk has started yet is canceled at once; the lock keeps a worker out
+    # while we look. A running job is canceled by its worker at the end of the chunk.
+    token = jobs.acquire_lock(job_id, settings.lock_ttl_s)
+    if token is not None:
+        try:
+            current = jobs.get(job_id)
+            if current is not None and current["state"] == JobState.queued:
+                stamp = now_iso()
+                jobs.update(job_id, state=JobState.canceled.value, finished_at=stamp, eta_s=None)
+        finally:
+            jobs.release_lock(job_id, token)
+    return _public(_owned(jobs, job_id, owner))
+
+
+@router.delete(
+    "/{job_id}",
+    status_code=status.HTTP_204_NO_CONTENT,
+    responses=_ERRORS,
+    summary="Delete a finished job and its files",
+)
+def delete_job(
+    job_id: JobId, owner: CurrentOwner, jobs: JobStoreDep, storage: StorageDep
+) -> Response:
+    job = _owned(jobs, job_id, owner)
+    if job["state"] in ACTIVE_STATES:
+        raise HTTPException(
+            status.HTTP_409_CONFLICT,
+            f"job {job_id} is {job['state']}: cancel it first, then delete it",
+        )
+    jobs.delete(job)
+    storage.remove(storage.job_dir(job_id))
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+@router.get(
+    "/{job_id}/artifacts",
+    response_model=ArtifactList,
+    responses=_ERRORS,
+    summary="Artefacts of a job (empty until it has succeeded)",
+)
+def list_artifacts(job_id: JobId, owner: CurrentOwner, jobs: JobStoreDep) -> ArtifactList:
+    job = _owned(jobs, job_id, owner)
+    data = [ArtifactPublic.model_validate(a) for a in job.get("artifacts") or []]
+    return ArtifactList(data=data, count=len(data))
+
+
+@router.get(
+    "/{job_id}/artifacts/{name}",
+    responses={
+        **_ERRORS,
+        200: {"content": {"application/octet-stream": {}}, "description": "The file"},
+        206: {"description": "Part of the file (Range request)"},
+        416: {"model": Message},
+    },
+    response_class=FileResponse,
+    summary="Download an artefact; Range requests resume a broken download",
+)
+def get_artifact(
+    job_id: JobId,
+    name: Annotated[str, PathParam(max_length=256, description="An artefact name.")],
+    owner: CurrentOwner,
+    jobs: JobStoreDep,
+    storage: StorageDep,
+) -> FileResponse:
+    if not is_safe_name(name):
+        raise HTTPException(
+            status.HTTP_400_BAD_REQUEST,
+            f"invalid artifact name {name!r}: a plain file name, without '/', '\\' or '..'",
+        )
+    job = _owned(jobs, job_id, owner)
+    entry = next((a for a in job.get("artifacts") or [] if a["name"] == name), None)
+    path = storage.artifact_path(job_id, name)
+    if entry is None or not path.is_file():
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"job {job_id} has no artifact {name!r}")
+    return FileResponse(path, media_type=entry["media_type"], filename=name)
+
+
+@router.get(
+    "/{job_id}/preview",
+    responses={**_ERRORS, 200: {"content": {"image/png": {}}, "description": "Map so far"}},
+    response_class=FileResponse,
+    summary="The occupancy map so far, as PNG, refreshed after every chunk",
+)
+def get_preview(
+    job_id: JobId, owner: CurrentOwner, jobs: JobStoreDep, storage: StorageDep
+) -> FileResponse:
+    _owned(jobs, job_id, owner)
+    path = storage.preview_path(job_id)
+    if not path.is_file():
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"job {job_id} has no preview yet")
+    return FileResponse(path, media_type="image/png", headers={"Cache-Control": "no-store"})

@@ -1,0 +1,140 @@
+"""What a run makes besides the trajectory and the map: frames while the engine runs, the
+texture stage, the video and preview, and the texture artefacts and metrics.
+
+Both ``slam run`` (``pipeline.run_slam``) and the workers use these, with the same frame
+schedule (a frame whenever the processed-scan count reaches a multiple of K, and one at the
+end), so a chunked job and an uninterrupted run write the same files.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from slam_core.engine import SlamEngine
+from slam_core.errors import SlamError
+from slam_core.frames import render_frame, write_png, write_preview, write_video
+from slam_core.io.dataset import Dataset
+from slam_core.texture import TextureParams
+from slam_core.texture_stage import (
+    TextureBuilder,
+    stereo_rig,
+    texture_metrics,
+    write_texture,
+)
+from slam_core.trajectory import Trajectory
+
+FRAME_NAME = "frame_{:06d}.png"
+
+
+def frame_path(folder: Path, scans_done: int) -> Path:
+    return folder / FRAME_NAME.format(scans_done)
+
+
+def write_engine_frame(engine: SlamEngine, folder: Path, max_side: int) -> Path:
+    """The engine's current map, path so far and particles as a frame PNG."""
+    folder.mkdir(parents=True, exist_ok=True)
+    path = frame_path(folder, engine.scans_done)
+    done = engine.scans_done
+    trajectory_xy = engine.poses[:done, :2]
+    write_png(path, render_frame(engine.grid, trajectory_xy, engine.particles, max_side))
+    return path
+
+
+def run_with_frames(
+    engine: SlamEngine,
+    max_scans: int | None,
+    frames_dir: Path | None,
+    every: int,
+    max_side: int = 1024,
+    progress: Callable[[int], None] | None = None,
+) -> int:
+    """``engine.run(max_scans)``, stopping at every multiple of ``every`` processed scans to
+    write a frame (and at the very end of the run). Returns the scans processed."""
+    target = (
+        engine.n_scans if max_scans is None else min(engine.n_scans, engine.scans_done + max_scans)
+    )
+    processed = 0
+    while engine.scans_done < target:
+        stop = target
+        if frames_dir is not None and every > 0:
+            stop = min(target, (engine.scans_done // every + 1) * every)
+        processed += engine.run(stop - engine.scans_done, progress=progress)
+        at_mark = frames_dir is not None and every > 0 and engine.scans_done % every == 0
+        if frames_dir is not None and (at_mark or engine.done):
+            write_engine_frame(engine, frames_dir, max_side)
+    return processed
+
+
+def new_texture_builder(
+    dataset: Dataset, trajectory: Trajectory, params: TextureParams
+) -> TextureBuilder | None:
+    """A texture builder when the dataset has images and a stereo calibration, else None."""
+    if not params.enabled or not dataset.images:
+        return None
+    rig = stereo_rig(dataset.calibration)
+    if rig is None:
+        return None
+    pairs = [(p.t_ns, p.left, p.right) for p in dataset.images]
+    return TextureBuilder(pairs, rig, trajectory, params)
+
+
+def write_texture_products(
+    out_dir: Path,
+    builder: TextureBuilder,
+    dataset: Dataset,
+    trajectory: Trajectory,
+    occupancy_png: Path | None,
+) -> tuple[list[Path], dict[str, Any]]:
+    """texture.png/.npy/.json, the occupancy map with the texture, and the texture summary."""
+    stats = builder.stats()
+    if builder.texture.cells_covered() == 0:
+        stats["error"] = "no road points were found in the images"
+        return [], stats
+    paths = write_texture(out_dir, builder.texture)
+    if occupancy_png is not None and occupancy_png.is_file():
+        paths.append(_overlay(out_dir, occupancy_png, builder))
+    metrics = texture_metrics(builder.texture, dataset.root, trajectory.xy)
+    if metrics is not None:
+        stats["metrics"] = metrics
+    return paths, stats
+
+
+def _overlay(out_dir: Path, occupancy_png: Path, builder: TextureBuilder) -> Path:
+    """occupancy_texture.png: the texture pasted onto the occupancy picture's free cells."""
+    occ = cv2.imread(str(occupancy_png), cv2.IMREAD_COLOR)
+    if occ is None:
+        raise SlamError(f"cannot read {occupancy_png}")
+    info = json.loads((out_dir / "occupancy.json").read_text())
+    res_png = float(info["resolution"]) * (info["shape"][1] / occ.shape[1])
+    ox, oy = info["origin"]
+    rgb, mask, (tx, ty) = builder.texture.mean_image()
+    rows, cols = np.mgrid[0 : occ.shape[0], 0 : occ.shape[1]]
+    x = ox + (cols + 0.5) * res_png
+    y = oy + (occ.shape[0] - rows - 0.5) * res_png
+    tc = np.floor((x - tx) / builder.texture.resolution).astype(np.int64)
+    tr = rgb.shape[0] - 1 - np.floor((y - ty) / builder.texture.resolution).astype(np.int64)
+    ok = (tc >= 0) & (tr >= 0) & (tc < rgb.shape[1]) & (tr < rgb.shape[0])
+    ok[ok] = mask[tr[ok], tc[ok]]
+    free = occ.sum(axis=2) == 0  # free cells are black in occupancy.png
+    paint = ok & free
+    occ[paint] = rgb[tr[paint], tc[paint]][:, ::-1]
+    path = out_dir / "occupancy_texture.png"
+    cv2.imwrite(str(path), occ)
+    return path
+
+
+def write_video_products(frames_dir: Path, out_dir: Path, fps: float) -> list[Path]:
+    """slam.mp4 (H.264) and preview.webp from the frames, in frame order."""
+    frames = sorted(frames_dir.glob("frame_*.png"))
+    if not frames:
+        return []
+    return [
+        write_video(frames, out_dir / "slam.mp4", fps=fps),
+        write_preview(frames, out_dir / "preview.webp"),
+    ]

@@ -1,0 +1,210 @@
+"""The task bodies called directly (no Celery), with a real Redis and a real storage root.
+
+The queue is replaced by one that records what would be sent, so each test can deliver
+steps in any order, twice, or not at all, as a broker might after crashes.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+from typing import Any
+
+import pytest
+from svc_harness import RedisServer
+
+from service.jobs_store import JobStore, redis_client
+from service.queue import TaskQueue
+from service.settings import Settings
+from service.storage import Storage, sha256_file
+from worker import runner, stages
+from worker.runner import LockBusy, WorkerContext, advance_job
+
+
+class RecordingQueue(TaskQueue):
+    def __init__(self) -> None:
+        self.sent: list[tuple[str, str, int]] = []
+
+    def send_step(self, stage: str, job_id: str, step: int, countdown: float | None = None) -> None:
+        self.sent.append((stage, job_id, step))
+
+
+@pytest.fixture
+def ctx(redis_server: RedisServer, tmp_path: Path) -> WorkerContext:
+    settings = Settings(
+        redis_url=redis_server.url, storage_root=tmp_path / "storage", lock_ttl_s=3.0
+    )
+    storage = Storage(settings.storage_root)
+    storage.ensure_layout()
+    return WorkerContext(
+        settings=settings,
+        storage=storage,
+        jobs=JobStore(redis_client(settings.redis_url)),
+        queue=RecordingQueue(),
+    )
+
+
+@pytest.fixture
+def job(ctx: WorkerContext, drive: Path) -> dict[str, Any]:
+    shutil.copytree(drive, ctx.storage.dataset_data("ds_runner"))
+    return ctx.jobs.create(
+        owner="tester",
+        dataset_id="ds_runner",
+        params={"particles": 20, "seed": 3, "max_scans": 1000},
+        chunk_scans=400,
+    )
+
+
+def _sent(ctx: WorkerContext) -> list[tuple[str, str, int]]:
+    assert isinstance(ctx.queue, RecordingQueue)
+    return ctx.queue.sent
+
+
+def _run_all(ctx: WorkerContext, job_id: str) -> dict[str, Any]:
+    step = 0
+    while True:
+        outcome = advance_job(ctx, job_id, step)
+        if outcome != "advanced":
+            break
+        step = _sent(ctx)[-1][2]
+    record = ctx.jobs.get(job_id)
+    assert record is not None
+    return record
+
+
+def test_steps_run_to_success_and_clean_up(ctx: WorkerContext, job: dict[str, Any]) -> None:
+    record = _run_all(ctx, job["id"])
+    assert record["state"] == "succeeded"
+    assert (record["scans_done"], record["scans_total"]) == (1000, 1000)
+    assert (record["chunks_done"], record["chunks_total"]) == (3, 3)
+    assert [s for s, _, _ in _sent(ctx)] == ["slam", "slam", "render"]
+    assert not ctx.storage.checkpoint_dir(job["id"]).exists()
+    names = {a["name"] for a in record["artifacts"]}
+    assert {"occupancy.png", "occupancy.npy", "trajectory.tum", "summary.json"} <= names
+    for entry in record["artifacts"]:
+        path = ctx.storage.artifact_path(job["id"], entry["name"])
+        assert sha256_file(path) == entry["sha256"]
+        assert path.stat().st_size == entry["size"]
+
+
+def test_duplicate_and_early_steps_are_dropped(ctx: WorkerContext, job: dict[str, Any]) -> None:
+    assert advance_job(ctx, job["id"], 0) == "advanced"
+    assert advance_job(ctx, job["id"], 0) == "duplicate"
+    assert advance_job(ctx, job["id"], 5) == "ahead"
+    record = ctx.jobs.get(job["id"])
+    assert record is not None and record["steps_done"] == 1
+    assert len(ctx.jobs.chunk_log(job["id"])) == 1
+
+
+def test_a_lost_send_is_repaired_by_the_redelivered_step(
+    ctx: WorkerContext, job: dict[str, Any]
+) -> None:
+    assert advance_job(ctx, job["id"], 0) == "advanced"
+    # As if the worker died after committing step 0 but before sending step 1.
+    ctx.jobs.update(job["id"], enqueued_step=0)
+    _sent(ctx).clear()
+    assert advance_job(ctx, job["id"], 0) == "duplicate-resent"
+    assert _sent(ctx) == [("slam", job["id"], 1)]
+
+
+def test_checkpoint_saved_but_not_committed_is_reused(
+    ctx: WorkerContext, job: dict[str, Any], tmp_path: Path
+) -> None:
+    """A kill between saving the checkpoint and committing the step loses nothing."""
+    assert advance_job(ctx, job["id"], 0) == "advanced"
+    record = ctx.jobs.get(job["id"])
+    assert record is not None
+    stages.slam_chunk(ctx, record)  # step 1's work, then "killed" before the commit
+    saved = ctx.storage.latest_checkpoint(job["id"])
+    assert saved is not None and saved.name == "state-000000800.npz"
+    assert advance_job(ctx, job["id"], 1) == "advanced"
+    assert ctx.storage.latest_checkpoint(job["id"]) == saved  # not run a second time
+    final = _run_all_from(ctx, job["id"], 2)
+    assert final["state"] == "succeeded" and final["scans_done"] == 1000
+
+    # Same artefacts as a job that never stopped.
+    other = ctx.jobs.create(
+        owner="tester", dataset_id="ds_runner", params=job["params"], chunk_scans=400
+    )
+    clean = _run_all(ctx, other["id"])
+    digests = {a["name"]: a["sha256"] for a in clean["artifacts"] if a["name"] != "summary.json"}
+    assert digests == {
+        a["name"]: a["sha256"] for a in final["artifacts"] if a["name"] != "summary.json"
+    }
+
+
+def _run_all_from(ctx: WorkerContext, job_id: str, step: int) -> dict[str, Any]:
+    while advance_job(ctx, job_id, step) == "advanced":
+        step = _sent(ctx)[-1][2]
+    record = ctx.jobs.get(job_id)
+    assert record is not None
+    return record
+
+
+def test_a_held_lock_makes_the_step_wait(ctx: WorkerContext, job: dict[str, Any]) -> None:
+    token = ctx.jobs.acquire_lock(job["id"], 5.0)
+    assert token is not None
+    with pytest.raises(LockBusy):
+        advance_job(ctx, job["id"], 0)
+    ctx.jobs.release_lock(job["id"], token)
+    assert advance_job(ctx, job["id"], 0) == "advanced"
+
+
+def test_cancel_request_is_honoured_at_the_next_step(
+    ctx: WorkerContext, job: dict[str, Any]
+) -> None:
+    assert advance_job(ctx, job["id"], 0) == "advanced"
+    assert ctx.storage.checkpoint_dir(job["id"]).exists()
+    ctx.jobs.update(job["id"], cancel_requested=True)
+    assert advance_job(ctx, job["id"], 1) == "canceled"
+    record = ctx.jobs.get(job["id"])
+    assert record is not None and record["state"] == "canceled"
+    assert not ctx.storage.checkpoint_dir(job["id"]).exists()
+    assert advance_job(ctx, job["id"], 1) == "finished"
+
+
+def test_a_failing_stage_fails_the_job_with_its_message(
+    ctx: WorkerContext, job: dict[str, Any], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def broken(ctx: WorkerContext, job: dict[str, Any]) -> runner.StepResult:
+        raise ValueError("the lidar is on fire")
+
+    monkeypatch.setattr(runner, "_stage_steps", lambda: {"slam": broken})
+    assert advance_job(ctx, job["id"], 0) == "failed"
+    record = ctx.jobs.get(job["id"])
+    assert record is not None
+    assert record["state"] == "failed"
+    assert record["error"] == "slam failed: the lidar is on fire"
+    assert record["finished_at"] is not None
+
+
+def test_a_deleted_job_is_cleaned_up_by_its_late_step(
+    ctx: WorkerContext, job: dict[str, Any]
+) -> None:
+    ctx.storage.job_dir(job["id"]).mkdir(parents=True)
+    ctx.jobs.delete(job)
+    assert advance_job(ctx, job["id"], 0) == "deleted"
+    assert not ctx.storage.job_dir(job["id"]).exists()
+
+
+def test_sweeper_resends_the_step_of_a_stalled_job_only(
+    ctx: WorkerContext, job: dict[str, Any]
+) -> None:
+    from worker.sweeper import sweep_stalled
+
+    assert advance_job(ctx, job["id"], 0) == "advanced"
+    _sent(ctx).clear()
+    assert sweep_stalled(ctx, stall_after_s=60) == []  # fresh: left alone
+    ctx.jobs.update(job["id"], updated_at="2000-01-01T00:00:00.000+00:00")
+    token = ctx.jobs.acquire_lock(job["id"], 5.0)
+    assert token is not None
+    assert sweep_stalled(ctx, stall_after_s=60) == []  # a step holds the lock
+    ctx.jobs.release_lock(job["id"], token)
+    assert sweep_stalled(ctx, stall_after_s=60) == [job["id"]]
+    assert _sent(ctx) == [("slam", job["id"], 1)]
+    assert sweep_stalled(ctx, stall_after_s=60) == []  # touched: not again at once
+    # The re-sent step and the original one: one runs, the other is a duplicate.
+    assert advance_job(ctx, job["id"], 1) == "advanced"
+    assert advance_job(ctx, job["id"], 1) == "duplicate"
+    ctx.jobs.update(job["id"], state="canceled")
+    assert job["id"] not in ctx.jobs.active_ids()
