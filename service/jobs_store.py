@@ -35,9 +35,9 @@ ACTIVE_STATES = frozenset({JobState.queued, JobState.running})
 TERMINAL_STATES = frozenset({JobState.succeeded, JobState.failed, JobState.canceled})
 
 # The stages of a job, in order, and their share of the progress bar. A stage joins by
-# adding its name here and a step function in worker.stages (texture will sit between).
-DEFAULT_STAGES: tuple[str, ...] = ("slam", "render")
-STAGE_WEIGHTS: dict[str, float] = {"slam": 0.9, "texture": 0.05, "render": 0.05}
+# adding its name here and a step function in worker.stages.
+DEFAULT_STAGES: tuple[str, ...] = ("slam", "texture", "render")
+STAGE_WEIGHTS: dict[str, float] = {"slam": 0.7, "texture": 0.2, "render": 0.1}
 
 
 def now_iso() -> str:

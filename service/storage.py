@@ -95,6 +95,19 @@ class Storage:
         found = sorted(p for p in folder.glob("state-*.npz") if p.is_file())
         return found[-1] if found else None
 
+    def texture_checkpoint(self, job_id: str) -> Path | None:
+        """The newest texture-stage checkpoint of a job, if any."""
+        folder = self.checkpoint_dir(job_id)
+        found = sorted(folder.glob("texture-*.npz")) if folder.is_dir() else []
+        return found[-1] if found else None
+
+    def texture_checkpoint_path(self, job_id: str, pairs_done: int) -> Path:
+        return self.checkpoint_dir(job_id) / f"texture-{pairs_done:07d}.npz"
+
+    def frames_dir(self, job_id: str) -> Path:
+        """Frames written while the job's SLAM stage runs (zipped into the artefacts)."""
+        return self.job_dir(job_id) / "frames"
+
     def artifacts_dir(self, job_id: str) -> Path:
         return self.job_dir(job_id) / "artifacts"
 
@@ -142,7 +155,9 @@ class Storage:
             path.unlink(missing_ok=True)
 
     def remove_checkpoints(self, job_id: str) -> None:
+        """Drop what only a running job needs: checkpoints and the loose frames."""
         self.remove(self.checkpoint_dir(job_id))
+        self.remove(self.frames_dir(job_id))
 
     def sweep(self, folder: str, max_age_s: float) -> int:
         """Remove entries of ``tmp/`` or ``uploads/`` untouched for ``max_age_s``.

@@ -18,11 +18,20 @@ def _print_json(obj: object) -> None:
 
 
 # ---------------------------------------------------------------- model <-> argparse
-def add_model_arguments(parser: argparse.ArgumentParser, model: type[Any]) -> None:
-    """One ``--option`` per field of a pydantic model, typed from its annotation."""
+def add_model_arguments(
+    parser: argparse.ArgumentParser, model: type[Any], prefix: str = ""
+) -> None:
+    """One ``--option`` per field of a pydantic model, typed from its annotation; nested
+    models give ``--outer-inner`` options."""
+    from pydantic import BaseModel
+
     for name, info in model.model_fields.items():
-        flag = "--" + name.replace("_", "-")
+        dest = prefix + name
+        flag = "--" + dest.replace("__", "-").replace("_", "-")
         annotation = info.annotation
+        if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+            add_model_arguments(parser, annotation, dest + "__")
+            continue
         origin = typing.get_origin(annotation)
         args = [a for a in typing.get_args(annotation) if a is not type(None)]
         optional = origin in (typing.Union, types.UnionType) and len(args) == 1
@@ -32,19 +41,19 @@ def add_model_arguments(parser: argparse.ArgumentParser, model: type[Any]) -> No
         help_text = (info.description or "") + f" (default: {info.default})"
         if annotation is bool:
             parser.add_argument(
-                flag, dest=name, action=argparse.BooleanOptionalAction, default=None, help=help_text
+                flag, dest=dest, action=argparse.BooleanOptionalAction, default=None, help=help_text
             )
         elif origin is typing.Literal:
             parser.add_argument(
-                flag, dest=name, choices=[str(a) for a in args], default=None, help=help_text
+                flag, dest=dest, choices=[str(a) for a in args], default=None, help=help_text
             )
         elif annotation in (int, float, str):
             kind = _or_none(annotation) if optional else annotation
             extra = " ('none' to unset)" if optional else ""
-            parser.add_argument(flag, dest=name, type=kind, default=None, help=help_text + extra)
+            parser.add_argument(flag, dest=dest, type=kind, default=None, help=help_text + extra)
         else:  # tuples, lists: JSON on the command line
             parser.add_argument(
-                flag, dest=name, type=json.loads, default=None, help=help_text + " [JSON]"
+                flag, dest=dest, type=json.loads, default=None, help=help_text + " [JSON]"
             )
 
 
@@ -59,22 +68,33 @@ def _or_none(kind: type[Any]) -> Any:
     return parse
 
 
-def model_from_args(model: type[Any], args: argparse.Namespace) -> Any:
-    """Build the model from the options the user gave (the rest keep their defaults).
+def model_values(args: argparse.Namespace) -> dict[str, Any]:
+    """The model options the user gave, nested by ``__`` (the rest keep their defaults)."""
+    values: dict[str, Any] = {}
+    for dest, value in vars(args).items():
+        if value is None or dest in ("func", "command"):
+            continue
+        *outer, leaf = dest.split("__")
+        node = values
+        for part in outer:
+            node = node.setdefault(part, {})
+        node[leaf] = None if value is _UNSET else value
+    return values
 
-    Validation errors become a ParameterError naming each field and its problem.
-    """
+
+def model_from_args(model: type[Any], args: argparse.Namespace) -> Any:
+    """Build the model from the options the user gave; validation errors become a
+    ParameterError naming each option and its problem."""
     from pydantic import ValidationError
 
     from slam_core.errors import ParameterError
 
-    given = {n: getattr(args, n) for n in model.model_fields if getattr(args, n, None) is not None}
-    given = {n: (None if v is _UNSET else v) for n, v in given.items()}
+    given = {k: v for k, v in model_values(args).items() if k in model.model_fields}
     try:
         return model(**given)
     except ValidationError as exc:
         problems = "; ".join(
-            f"--{'.'.join(str(p) for p in e['loc']).replace('_', '-')}: {e['msg']}"
+            f"--{'-'.join(str(p) for p in e['loc']).replace('_', '-')}: {e['msg']}"
             for e in exc.errors()
         )
         raise ParameterError(problems) from None

@@ -9,6 +9,7 @@ end), so a chunked job and an uninterrupted run write the same files.
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -138,3 +139,46 @@ def write_video_products(frames_dir: Path, out_dir: Path, fps: float) -> list[Pa
         write_video(frames, out_dir / "slam.mp4", fps=fps),
         write_preview(frames, out_dir / "preview.webp"),
     ]
+
+
+def finish_run(
+    out_dir: Path,
+    result: tuple[Trajectory, Any, dict[str, Any]],
+    dataset: Dataset,
+    params: Any,
+    timings: dict[str, float],
+    odometry: Trajectory,
+    frames_dir: Path | None,
+    builder: TextureBuilder | None,
+) -> list[Path]:
+    """Every artefact of a finished run in ``out_dir``: trajectories, map, summary (from
+    ``pipeline.write_artifacts``), then texture, video and preview, with their facts added
+    to ``summary.json``. ``frames_dir`` may lie inside ``out_dir`` (``slam run``) or not."""
+    from slam_core.pipeline import write_artifacts
+
+    paths = write_artifacts(result, dataset, params, out_dir, timings, odometry)
+    summary_path = out_dir / "summary.json"
+    summary = json.loads(summary_path.read_text())
+    if builder is not None:
+        tex_paths, tex_stats = write_texture_products(
+            out_dir, builder, dataset, result[0], out_dir / "occupancy.png"
+        )
+        paths += tex_paths
+        # Timings vary from run to run; they live with the others, the rest is reproducible.
+        timing = summary.setdefault("timings_s", {})
+        timing["texture"] = tex_stats.pop("seconds")
+        timing["texture_per_pair"] = tex_stats.pop("seconds_per_pair")
+        summary["texture"] = tex_stats
+    if frames_dir is not None:
+        began = time.perf_counter()
+        frames = sorted(frames_dir.glob("frame_*.png"))
+        video = write_video_products(frames_dir, out_dir, params.video_fps) if params.video else []
+        paths += video
+        summary["frames"] = {
+            "count": len(frames),
+            "every_scans": params.frame_every,
+            "video": [p.name for p in video],
+        }
+        summary.setdefault("timings_s", {})["video"] = round(time.perf_counter() - began, 3)
+    summary_path.write_text(json.dumps(summary, indent=2))
+    return paths

@@ -121,7 +121,7 @@ class Heartbeat:
 def _stage_steps() -> dict[str, StageStep]:
     from worker import stages
 
-    return {"slam": stages.slam_chunk, "render": stages.render}
+    return {"slam": stages.slam_chunk, "texture": stages.texture_chunk, "render": stages.render}
 
 
 def advance_job(

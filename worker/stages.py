@@ -1,9 +1,11 @@
 """The stages of a job, one bounded step at a time; each calls ``slam_core`` and stores.
 
-``slam``: one chunk of scans per step, from the last checkpoint to the next, then the
-engine state is saved (``save_state`` writes a temp file and renames it) and a preview of
-the map is written. ``render``: the artefacts from the final state. A ``texture`` stage
-would sit between them, also chunked over the images, resuming from its own checkpoint.
+``slam``: one chunk of scans per step, from the last checkpoint to the next, writing a
+frame at every multiple of ``frame_every`` scans; then the engine state is saved
+(``save_state`` writes a temp file and renames it) and a preview of the map is written.
+``texture``: a chunk of stereo pairs per step along the final trajectory, resuming from its
+own checkpoint. ``render``: the artefacts from the final states (``products.finish_run``,
+the same function ``slam run`` uses), the frames zipped.
 """
 
 from __future__ import annotations
@@ -19,14 +21,20 @@ from pathlib import Path
 from typing import Any
 
 import cv2
+import numpy as np
 
 from service.storage import sha256_file
-from slam_core.artifacts import map_image
 from slam_core.config import RunParams
 from slam_core.engine import SlamEngine, SlamInputs
+from slam_core.frames import render_frame
 from slam_core.io.dataset import Dataset, open_dataset
-from slam_core.pipeline import prepare_inputs, write_artifacts
+from slam_core.pipeline import prepare_inputs
+from slam_core.products import finish_run, new_texture_builder, run_with_frames
+from slam_core.texture_stage import TextureBuilder
 from worker.runner import StepResult, WorkerContext, chunks_for
+
+# Stereo pairs per texture step: a pair takes well under a second, so a step is short.
+TEXTURE_CHUNK_PAIRS = 25
 
 # Reading a real drive takes seconds; a worker keeps the last few it used.
 _INPUTS: OrderedDict[str, tuple[Dataset, SlamInputs]] = OrderedDict()
@@ -67,10 +75,10 @@ def _engine(ctx: WorkerContext, job: dict[str, Any]) -> tuple[Dataset, RunParams
 
 
 def _write_preview(ctx: WorkerContext, job_id: str, engine: SlamEngine) -> None:
-    trajectory, grid, _ = engine.result()
-    if grid.n_tiles == 0:
+    if engine.grid.n_tiles == 0:
         return
-    rgb = map_image(grid.to_dense(), {"path": trajectory.xy})
+    # Rendered from the tiles at a bounded size: cheap even when the map is large.
+    rgb = render_frame(engine.grid, engine.poses[: engine.scans_done, :2], engine.particles)
     ok, png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     if ok:
         ctx.storage.write_bytes_atomic(ctx.storage.preview_path(job_id), png.tobytes())
@@ -87,7 +95,15 @@ def slam_chunk(ctx: WorkerContext, job: dict[str, Any]) -> StepResult:
     chunk = int(job["steps_done"]) - int(job.get("stage_step0", 0))
     target = min(n, (chunk + 1) * chunk_scans)
     if engine.scans_done < target or ctx.storage.latest_checkpoint(job["id"]) is None:
-        engine.run(max_scans=max(0, target - engine.scans_done))
+        params = engine.params
+        frames = ctx.storage.frames_dir(job["id"]) if params.frame_every > 0 else None
+        run_with_frames(
+            engine,
+            max(0, target - engine.scans_done),
+            frames,
+            params.frame_every,
+            params.frame_max_side,
+        )
         folder = ctx.storage.checkpoint_dir(job["id"])
         folder.mkdir(parents=True, exist_ok=True)
         saved = engine.save_state(ctx.storage.checkpoint_path(job["id"], engine.scans_done))
@@ -135,18 +151,60 @@ def manifest_of(folder: Path) -> list[dict[str, Any]]:
     return entries
 
 
-def render(ctx: WorkerContext, job: dict[str, Any]) -> StepResult:
-    """Write the artefacts from the final engine state; folders (frames) become zips."""
+def _texture_builder(
+    ctx: WorkerContext, job: dict[str, Any], dataset: Dataset, params: RunParams,
+    engine: SlamEngine,
+) -> TextureBuilder | None:
+    """The job's texture builder along the final trajectory, at its last checkpoint."""
+    builder = new_texture_builder(dataset, engine.result()[0], params.texture)
+    checkpoint = ctx.storage.texture_checkpoint(job["id"])
+    if builder is not None and checkpoint is not None:
+        with np.load(checkpoint) as state:
+            builder.load_state_dict(dict(state))
+    return builder
+
+
+def texture_chunk(ctx: WorkerContext, job: dict[str, Any]) -> StepResult:
+    """Place the next chunk of stereo pairs into the texture map and checkpoint it."""
     dataset, params, engine = _engine(ctx, job)
+    builder = _texture_builder(ctx, job, dataset, params, engine)
+    if builder is None or builder.total == 0:
+        return StepResult(stage_done=True)
+    chunk = int(job["steps_done"]) - int(job.get("stage_step0", 0))
+    target = min(builder.total, (chunk + 1) * TEXTURE_CHUNK_PAIRS)
+    if builder.done < target:
+        builder.run(target - builder.done)
+        path = ctx.storage.texture_checkpoint_path(job["id"], builder.done)
+        with ctx.storage.atomic_file(path) as tmp, tmp.open("wb") as fh:
+            np.savez(fh, **builder.state_dict())  # type: ignore[arg-type]  # numpy stub: kwds
+        for old in ctx.storage.checkpoint_dir(job["id"]).glob("texture-*.npz"):
+            if old != path:
+                old.unlink(missing_ok=True)
+    return StepResult(
+        stage_done=builder.done >= builder.total, stage_fraction=builder.done / builder.total
+    )
+
+
+def render(ctx: WorkerContext, job: dict[str, Any]) -> StepResult:
+    """Write the artefacts from the final states; the frames become frames.zip."""
+    dataset, params, engine = _engine(ctx, job)
+    builder = _texture_builder(ctx, job, dataset, params, engine)
+    frames = ctx.storage.frames_dir(job["id"])
     staging = ctx.storage.temp_path(f"artifacts-{job['id']}")
     staging.mkdir(parents=True)
     try:
-        write_artifacts(
-            engine.result(), dataset, params, staging, {"engine": float(job["compute_s"])}
+        finish_run(
+            staging,
+            engine.result(),
+            dataset,
+            params,
+            {"engine": float(job["compute_s"])},
+            engine.inputs.odometry,
+            frames if frames.is_dir() else None,
+            builder,
         )
-        for sub in sorted(p for p in staging.iterdir() if p.is_dir()):
-            _zip_folder(sub, staging / f"{sub.name}.zip")
-            shutil.rmtree(sub)
+        if frames.is_dir():
+            _zip_folder(frames, staging / "frames.zip")
         manifest = manifest_of(staging)
         (staging / ".manifest.json").write_text(json.dumps(manifest, indent=2))
         final = ctx.storage.artifacts_dir(job["id"])

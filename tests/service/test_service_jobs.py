@@ -7,11 +7,13 @@ summary differs only in timings), whatever was killed or restarted on the way.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import random
 import subprocess
 import time
+import zipfile
 from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
@@ -49,8 +51,11 @@ def reference(drive: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str
 
     out = tmp_path_factory.mktemp("reference")
     run_slam(drive, out, RunParams(**JOB_PARAMS), progress=False)
-    files = {p.name: sha256_file(p) for p in out.iterdir() if p.name != "summary.json"}
-    return {"files": files, "summary": _stable_summary(out / "summary.json")}
+    files = {
+        p.name: sha256_file(p) for p in out.iterdir() if p.is_file() and p.name != "summary.json"
+    }
+    frames = {p.name: sha256_file(p) for p in sorted((out / "frames").glob("*.png"))}
+    return {"files": files, "frames": frames, "summary": _stable_summary(out / "summary.json")}
 
 
 def _assert_matches_reference(
@@ -58,9 +63,12 @@ def _assert_matches_reference(
 ) -> None:
     paths = client.download(job_id, out)
     names = {p.name for p in paths}
-    assert names == set(reference["files"]) | {"summary.json"}
+    assert names == set(reference["files"]) | {"summary.json", "frames.zip"}
     for name, digest in reference["files"].items():
         assert sha256_file(out / name) == digest, f"{name} differs from the uninterrupted run"
+    with zipfile.ZipFile(out / "frames.zip") as zf:
+        frames = {n: hashlib.sha256(zf.read(n)).hexdigest() for n in sorted(zf.namelist())}
+    assert frames == reference["frames"], "the frames differ from the uninterrupted run"
     assert _stable_summary(out / "summary.json") == reference["summary"]
 
 
@@ -263,7 +271,7 @@ def test_two_workers_three_jobs_each_chunk_once(
     job_ids = [_new_job(alice, drive_dataset) for _ in range(3)]
     for job_id in job_ids:
         _wait_for(alice, job_id, lambda j: j["state"] == "succeeded", timeout=180)
-    n_steps = 3000 // CHUNK_SCANS + 1  # the chunks, then render
+    n_steps = 3000 // CHUNK_SCANS + 2  # the chunks, texture (no images: one step), render
     workers = set()
     for job_id in job_ids:
         log = _chunk_log(service_env["SLAM_REDIS_URL"], job_id)

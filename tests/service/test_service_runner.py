@@ -77,7 +77,7 @@ def test_steps_run_to_success_and_clean_up(ctx: WorkerContext, job: dict[str, An
     assert record["state"] == "succeeded"
     assert (record["scans_done"], record["scans_total"]) == (1000, 1000)
     assert (record["chunks_done"], record["chunks_total"]) == (3, 3)
-    assert [s for s, _, _ in _sent(ctx)] == ["slam", "slam", "render"]
+    assert [s for s, _, _ in _sent(ctx)] == ["slam", "slam", "texture", "render"]
     assert not ctx.storage.checkpoint_dir(job["id"]).exists()
     names = {a["name"] for a in record["artifacts"]}
     assert {"occupancy.png", "occupancy.npy", "trajectory.tum", "summary.json"} <= names

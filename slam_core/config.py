@@ -1,0 +1,173 @@
+"""The one validated parameter model of a SLAM run (``RunParams``).
+
+The CLI builds it from its flags, the HTTP service accepts exactly this model as a request
+body, and the engine reads nothing else. Every field has bounds and a message a user can
+act on; unknown fields are refused (a misspelt option must not be silently ignored).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from slam_core.errors import ParameterError
+from slam_core.texture import TextureParams
+
+LOG4 = math.log(4.0)
+
+
+class RunParams(BaseModel):
+    """Everything a SLAM run takes. Distances in metres, angles in radians unless named ``_deg``.
+
+    Defaults are the configuration that met the accuracy and speed targets on generated
+    drives (see ``bench/RESULTS.md``); the paper's own settings are noted per field.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+    # --- filter size, input selection, reproducibility ---------------------------------
+    particles: int = Field(100, ge=1, le=100_000, description="Number of particles (paper: 50).")
+    scan_stride: int = Field(1, ge=1, le=10_000, description="Use every n-th lidar scan.")
+    seed: int = Field(0, ge=0, le=2**63 - 1, description="Seed of the run's random generator.")
+    max_scans: int | None = Field(
+        None, ge=1, description="Stop after this many processed scans (None: all)."
+    )
+
+    # --- lidar point selection --------------------------------------------------------
+    min_range: float = Field(2.0, ge=0.0, description="Closer returns are dropped (paper: 2 m).")
+    max_range: float = Field(75.0, gt=0.0, description="Farther returns are dropped (paper: 75 m).")
+    z_min: float | None = Field(
+        None, description="Keep points at or above this height in the vehicle frame (m)."
+    )
+    z_max: float | None = Field(
+        None, description="Keep points at or below this height in the vehicle frame (m)."
+    )
+    min_points: int = Field(
+        50, ge=1, description="Scans with fewer valid points skip the update and the mapping."
+    )
+
+    # --- occupancy grid -----------------------------------------------------------------
+    resolution: float = Field(0.2, gt=0.0, le=10.0, description="Cell size (m); paper: 1 m.")
+    tile_size: int = Field(64, ge=8, le=1024, description="Cells per tile side (power of 2).")
+    log_odds_hit: float = Field(LOG4, gt=0.0, description="Added to the cell a beam ends in.")
+    log_odds_free: float = Field(LOG4, gt=0.0, description="Subtracted from cells a beam crosses.")
+    log_odds_clamp: float = Field(100.0, gt=0.0, description="Log-odds are clamped to +-this.")
+
+    # --- observation model: map correlation -------------------------------------------
+    offsets_k: int = Field(
+        4, ge=0, le=20, description="xy offsets searched: (2k+1)^2 cells (paper: k=4, 9x9)."
+    )
+    yaw_offsets: int = Field(
+        1, ge=0, le=20, description="Yaw offsets searched each side of 0 (0: no yaw search)."
+    )
+    yaw_step_deg: float = Field(0.1, gt=0.0, le=10.0, description="Spacing of yaw offsets (deg).")
+    correlation: Literal["occupied", "known"] = Field(
+        "known",
+        description=(
+            "'occupied': number of scan points on occupied cells (paper); 'known': the same, "
+            "counting only the points that fall on known cells from the current estimate, "
+            "the same points for every particle and offset, so points beyond the edge of the "
+            "map do not reward pulling the scan back onto the part already seen."
+        ),
+    )
+    offset_sigma: float | None = Field(
+        0.05,
+        gt=0.0,
+        description=(
+            "Gaussian prior (m) on the xy offset, in correlation units per point; keeps a "
+            "flat correlation (long street) at the predicted pose. None: no prior (paper)."
+        ),
+    )
+    yaw_sigma_deg: float | None = Field(
+        0.1,
+        gt=0.0,
+        description="Gaussian prior (deg) on the yaw offset, in correlation units (points); "
+        "None: no prior.",
+    )
+    move_to_best: bool = Field(
+        True, description="Move each particle to its best offset (course method)."
+    )
+    temperature: float = Field(
+        6.0, gt=0.0, description="Softmax temperature: weight ~ exp(correlation / temperature)."
+    )
+    neff_threshold: float = Field(
+        0.2, gt=0.0, le=1.0, description="Resample when N_eff < this fraction of N (paper: 0.2)."
+    )
+    resampling: Literal["stratified", "systematic"] = "stratified"
+    map_update_from: Literal["best", "mean"] = Field(
+        "mean", description="Pose the map and trajectory follow: best particle (paper) or mean."
+    )
+
+    # --- motion noise: sigma = frac * |increment| + floor, per scan ---------------------
+    noise_xy_frac: float = Field(
+        0.1, ge=0.0, description="xy noise std per metre of motion (paper: v/10)."
+    )
+    noise_yaw_frac: float = Field(
+        0.1, ge=0.0, description="Yaw noise std per radian of turn (paper: omega/10)."
+    )
+    noise_yaw_per_m: float = Field(
+        0.0005, ge=0.0, description="Extra yaw noise std (rad) per metre driven."
+    )
+    noise_xy_floor: float = Field(0.0, ge=0.0, description="xy noise std (m) added every scan.")
+    noise_yaw_floor: float = Field(0.0, ge=0.0, description="Yaw noise std (rad) every scan.")
+
+    # --- bad input ----------------------------------------------------------------------
+    update_distance: float = Field(
+        0.5,
+        ge=0.0,
+        description="Correlation update and mapping once the car has moved this far (m) "
+        "since the last one (0: every scan); every scan is still predicted and output.",
+    )
+    update_yaw: float = Field(
+        0.05, ge=0.0, description="... or turned this much (rad) since the last update."
+    )
+    max_speed: float = Field(
+        60.0, gt=0.0, description="Odometry faster than this (m/s) is an encoder jump."
+    )
+    max_yaw_rate: float = Field(
+        6.0, gt=0.0, description="Odometry turning faster than this (rad/s) is a jump."
+    )
+
+    # --- products: frames, video, texture -------------------------------------------
+    frame_every: int = Field(
+        500, ge=0, description="A frame (map, path, particles) every this many scans; 0: none."
+    )
+    frame_max_side: int = Field(1024, ge=64, le=8192, description="Largest frame side (pixels).")
+    video: bool = Field(True, description="Make slam.mp4 (H.264) and preview.webp from frames.")
+    video_fps: float = Field(20.0, gt=0.0, le=120.0, description="Frames per second of the video.")
+    texture: TextureParams = Field(
+        default_factory=TextureParams, description="Texture map from the stereo images."
+    )
+
+    @model_validator(mode="after")
+    def _check_consistency(self) -> RunParams:
+        if self.max_range <= self.min_range:
+            raise ValueError(
+                f"max_range ({self.max_range}) must be greater than min_range ({self.min_range})"
+            )
+        if self.z_min is not None and self.z_max is not None and self.z_max <= self.z_min:
+            raise ValueError(f"z_max ({self.z_max}) must be greater than z_min ({self.z_min})")
+        if self.tile_size & (self.tile_size - 1):
+            raise ValueError(f"tile_size must be a power of 2, got {self.tile_size}")
+        if self.resolution < 0.02:
+            raise ValueError(f"resolution must be at least 0.02 m, got {self.resolution}")
+        return self
+
+    @property
+    def tile_shift(self) -> int:
+        """log2 of ``tile_size``."""
+        return int(self.tile_size).bit_length() - 1
+
+    @classmethod
+    def parse(cls, data: dict[str, Any]) -> RunParams:
+        """Validate ``data`` and raise ``ParameterError`` (one line per problem) on failure."""
+        try:
+            return cls.model_validate(data)
+        except ValidationError as exc:
+            lines = []
+            for err in exc.errors():
+                loc = ".".join(str(p) for p in err["loc"]) or "params"
+                lines.append(f"{loc}: {err['msg']}")
+            raise ParameterError("invalid run parameters: " + "; ".join(lines)) from exc

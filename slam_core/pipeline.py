@@ -1,0 +1,155 @@
+"""A whole SLAM run: dataset in, artefacts out (what ``slam run`` and the workers call).
+
+``prepare_inputs`` turns a loaded dataset into engine inputs, ``SlamEngine`` does the work
+(possibly in chunks, in several processes), ``write_artifacts`` writes the files and the
+summary. ``run_slam`` chains the three with a progress bar.
+"""
+
+from __future__ import annotations
+
+import json
+import resource
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from slam_core.artifacts import write_run_files
+from slam_core.config import RunParams
+from slam_core.engine import SlamEngine, SlamInputs
+from slam_core.grid import TiledGrid
+from slam_core.io.dataset import Dataset, dataset_facts, open_dataset
+from slam_core.metrics import trajectory_error
+from slam_core.motion import odometry_of
+from slam_core.trajectory import Trajectory
+
+EngineResult = tuple[Trajectory, TiledGrid, dict[str, Any]]
+
+
+def prepare_inputs(
+    dataset: Dataset, params: RunParams, odometry: Trajectory | None = None
+) -> SlamInputs:
+    """Engine inputs of a dataset: scans, beam layout, lidar extrinsic, odometry.
+
+    ``odometry`` defaults to the dataset's dead reckoning (encoders + gyro); any other
+    source (e.g. a CARMEN log's odometry) can be passed instead.
+    """
+    odo = odometry_of(dataset) if odometry is None else odometry
+    return SlamInputs(
+        scan_t=dataset.lidar_t,
+        ranges=dataset.lidar_ranges,
+        beam_angles=dataset.beam_angles(),
+        lidar_extrinsic=dataset.calibration.vehicle_to_lidar,
+        odometry=odo,
+        meta={"root": str(dataset.root)},
+    )
+
+
+def peak_memory_mb() -> float:
+    """Peak resident memory of this process so far (MB)."""
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return float(rss) / (1024.0 * 1024.0 if sys.platform == "darwin" else 1024.0)
+
+
+def summarise(
+    result: EngineResult,
+    dataset: Dataset,
+    params: RunParams,
+    timings: dict[str, float],
+    odometry: Trajectory,
+) -> dict[str, Any]:
+    """summary.json: parameters, dataset facts, timings, filter statistics, errors."""
+    traj, grid, stats = result
+    dr = Trajectory(traj.t_ns.copy(), odometry.interpolate(traj.t_ns))
+    engine_s = timings.get("engine", 0.0)
+    total_s = sum(timings.values())
+    summary: dict[str, Any] = {
+        "params": params.model_dump(),
+        "dataset": dataset_facts(dataset),
+        "scans_processed": len(traj),
+        "timings_s": {**timings, "total": total_s, "engine_stages": stats["timings_s"]},
+        "scans_per_second": {
+            "engine": len(traj) / engine_s if engine_s > 0 else None,
+            "end_to_end": len(traj) / total_s if total_s > 0 else None,
+        },
+        "peak_memory_mb": peak_memory_mb(),
+        "filter": {k: v for k, v in stats.items() if k != "timings_s"},
+        "bad_input": {
+            "empty_scans": stats["empty_scans"],
+            "stationary_scans": stats["stationary_scans"],
+            "odometry_jumps": stats["odometry_jumps"],
+        },
+        "map": {
+            "tiles": grid.n_tiles,
+            "tile_size": grid.tile_size,
+            "resolution": grid.resolution,
+            "bytes": grid.memory_bytes,
+        },
+    }
+    gt = dataset.ground_truth
+    if gt is not None and len(traj) >= 2:
+        slam_err = trajectory_error(traj, gt, align=True)
+        dr_err = trajectory_error(dr, gt, align=True)
+        summary["trajectory_error"] = {"slam": slam_err, "dead_reckoning": dr_err}
+        s_rmse = slam_err["aligned"]["rmse"]  # type: ignore[index]
+        d_rmse = dr_err["aligned"]["rmse"]  # type: ignore[index]
+        summary["trajectory_error"]["slam_over_dead_reckoning"] = (
+            s_rmse / d_rmse if d_rmse > 0 else None
+        )
+    return summary
+
+
+def write_artifacts(
+    result: EngineResult,
+    dataset: Dataset,
+    params: RunParams,
+    out_dir: str | Path,
+    timings: dict[str, float],
+    odometry: Trajectory | None = None,
+) -> list[Path]:
+    """Write every artefact of a finished (or partial) run into ``out_dir``; returns paths."""
+    odo = odometry_of(dataset) if odometry is None else odometry
+    traj, grid, _ = result
+    summary = summarise(result, dataset, params, timings, odo)
+    dr = Trajectory(traj.t_ns.copy(), odo.interpolate(traj.t_ns))
+    return write_run_files(Path(out_dir), traj, dr, grid, summary)
+
+
+def run_slam(
+    dataset_path: str | Path, out_dir: str | Path, params: RunParams, progress: bool = True
+) -> dict[str, Any]:
+    """Open the dataset, run SLAM over it (a frame every ``frame_every`` scans), build the
+    texture from its stereo pairs, write every artefact; returns the summary."""
+    from slam_core.products import finish_run, new_texture_builder, run_with_frames
+
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    dataset = open_dataset(dataset_path)
+    t1 = time.perf_counter()
+    timings["load"] = t1 - t0
+    odometry = odometry_of(dataset)
+    inputs = prepare_inputs(dataset, params, odometry)
+    engine = SlamEngine(inputs, params)
+    t2 = time.perf_counter()
+    timings["prepare"] = t2 - t1
+    out = Path(out_dir)
+    frames = out / "frames" if params.frame_every > 0 else None
+    with tqdm(
+        total=engine.n_scans, unit="scan", disable=not progress, desc="slam", smoothing=0.05
+    ) as bar:
+        run_with_frames(
+            engine, None, frames, params.frame_every, params.frame_max_side, progress=bar.update
+        )
+    t3 = time.perf_counter()
+    timings["engine"] = t3 - t2
+    builder = new_texture_builder(dataset, engine.result()[0], params.texture)
+    if builder is not None:
+        with tqdm(total=builder.total, unit="pair", disable=not progress, desc="texture") as bar:
+            builder.run(progress=bar.update)
+    paths = finish_run(out, engine.result(), dataset, params, timings, odometry, frames, builder)
+    summary: dict[str, Any] = json.loads((out / "summary.json").read_text())
+    summary["files"] = [str(p) for p in paths]
+    summary["timings_s"]["artifacts"] = time.perf_counter() - t3
+    return summary
