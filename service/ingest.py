@@ -18,6 +18,7 @@ from service.jobs_store import now_iso
 from service.settings import Settings
 from service.storage import Storage
 from slam_core.errors import DatasetError, SlamError
+from slam_core.io.carmen import is_carmen_log
 from slam_core.io.dataset import dataset_facts, open_dataset
 
 
@@ -77,13 +78,22 @@ def ingest_archive(
     unpack_dir = storage.temp_path("unpack")
     try:
         try:
-            kind = sniff_format(archive)
-            root = unpack_archive(
-                archive,
-                unpack_dir,
-                max_bytes=settings.max_unpacked_bytes,
-                max_files=settings.max_unpacked_files,
-            )
+            if is_carmen_log(archive):
+                # A CARMEN laser log (plain or gzip) is a dataset by itself.
+                kind = "carmen"
+                root = unpack_dir / "data"
+                root.mkdir(parents=True)
+                with archive.open("rb") as fh:
+                    suffix = ".log.gz" if fh.read(2) == b"\x1f\x8b" else ".log"
+                shutil.move(archive, root / f"carmen{suffix}")
+            else:
+                kind = sniff_format(archive)
+                root = unpack_archive(
+                    archive,
+                    unpack_dir,
+                    max_bytes=settings.max_unpacked_bytes,
+                    max_files=settings.max_unpacked_files,
+                )
         except ArchiveError as exc:
             raise IngestError(422, f"invalid archive: {exc}") from exc
         finally:

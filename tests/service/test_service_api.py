@@ -133,6 +133,18 @@ def test_resumable_upload_registers_dataset_with_facts(
     assert len(str(drive_dataset["sha256"])) == 64
 
 
+def test_a_carmen_log_is_a_dataset(api_url: str, storage_snapshot: None) -> None:
+    log = (
+        Path(__file__).resolve().parents[3] / "shared" / "data" / "carmen" / "aces-corrected.log.gz"
+    )
+    response = _post_archive(api_url, log.read_bytes())
+    assert response.status_code == 201, response.text
+    body = response.json()
+    assert body["format"] == "carmen"
+    assert (body["facts"]["scans"], body["facts"]["beams"]) == (440, 180)
+    assert httpx.delete(f"{api_url}/v1/datasets/{body['id']}", headers=_auth()).status_code == 204
+
+
 def test_streamed_upload_returns_sha256_of_the_bytes(
     api_url: str, drive: Path, storage_snapshot: None
 ) -> None:
