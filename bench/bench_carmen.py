@@ -78,36 +78,46 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--logs", nargs="+", default=["intel", "aces"])
-    parser.add_argument("--maps-out", type=Path, default=None,
-                        help="write occupancy PNGs of the first seed here")
+    parser.add_argument(
+        "--maps-out", type=Path, default=None, help="write occupancy PNGs of the first seed here"
+    )
     parser.add_argument("--params", type=json.loads, default={}, help="RunParams overrides (JSON)")
     args = parser.parse_args()
     params = {**PARAMS, **args.params}
     print(f"drift model: {DRIFT}")
     print(f"run parameters: {params}")
-    print(f"{'log':6} {'seed':>4} {'scans':>6} {'time s':>7} {'SLAM m':>8} {'DR m':>8} {'ratio':>7}")
+    print(
+        f"{'log':6} {'seed':>4} {'scans':>6} {'time s':>7} {'SLAM m':>8} {'DR m':>8} {'ratio':>7}"
+    )
     rows = []
     for name in args.logs:
         for seed in args.seeds:
             r = run_log(name, seed, params)
             rows.append(r)
-            print(f"{name:6} {seed:4d} {r['scans']:6d} {r['seconds']:7.1f} {r['slam_rmse']:8.3f} "
-                  f"{r['dead_reckoning_rmse']:8.3f} {r['ratio']:7.3f}", flush=True)
+            print(
+                f"{name:6} {seed:4d} {r['scans']:6d} {r['seconds']:7.1f} {r['slam_rmse']:8.3f} "
+                f"{r['dead_reckoning_rmse']:8.3f} {r['ratio']:7.3f}",
+                flush=True,
+            )
             if args.maps_out is not None and seed == args.seeds[0]:
                 from slam_core.artifacts import map_image
                 from slam_core.frames import write_png
 
                 args.maps_out.mkdir(parents=True, exist_ok=True)
                 traj, grid, _ = r["engine"].result()
-                write_png(args.maps_out / f"carmen_{name}.png",
-                          map_image(grid.to_dense(), {"path": traj.xy}))
+                write_png(
+                    args.maps_out / f"carmen_{name}.png",
+                    map_image(grid.to_dense(), {"path": traj.xy}),
+                )
     for name in args.logs:
         sel = [r for r in rows if r["log"] == name]
         worst = max(r["slam_rmse"] for r in sel)
         ratio = max(r["ratio"] for r in sel)
         ok = worst < 0.3 and ratio < 0.1
-        print(f"{name}: worst SLAM RMSE {worst:.3f} m, worst ratio {ratio:.3f} "
-              f"-> {'meets' if ok else 'MISSES'} the target (< 0.3 m and < 10 % of DR)")
+        print(
+            f"{name}: worst SLAM RMSE {worst:.3f} m, worst ratio {ratio:.3f} "
+            f"-> {'meets' if ok else 'MISSES'} the target (< 0.3 m and < 10 % of DR)"
+        )
 
 
 if __name__ == "__main__":

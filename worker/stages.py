@@ -152,7 +152,10 @@ def manifest_of(folder: Path) -> list[dict[str, Any]]:
 
 
 def _texture_builder(
-    ctx: WorkerContext, job: dict[str, Any], dataset: Dataset, params: RunParams,
+    ctx: WorkerContext,
+    job: dict[str, Any],
+    dataset: Dataset,
+    params: RunParams,
     engine: SlamEngine,
 ) -> TextureBuilder | None:
     """The job's texture builder along the final trajectory, at its last checkpoint."""

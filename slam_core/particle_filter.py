@@ -1,0 +1,128 @@
+"""Particle filter over planar poses: prediction, weight update, N_eff, resampling.
+
+Pure numpy over (N, 3) particle arrays [x, y, yaw] in the world frame (m, rad). All
+randomness comes from the ``np.random.Generator`` passed in.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+
+from slam_core.errors import GeometryError, ParameterError
+
+
+def _check_particles(particles: np.ndarray) -> None:
+    if particles.ndim != 2 or particles.shape[1] != 3:
+        raise GeometryError(f"particles must be (N, 3) [x, y, yaw], got {particles.shape}")
+
+
+def relative_motion(prev: np.ndarray, curr: np.ndarray) -> np.ndarray:
+    """Increment from pose ``prev`` to ``curr`` expressed in ``prev``'s frame.
+
+    prev, curr: (..., 3) [x, y, yaw] world poses (m, rad). Returns (..., 3)
+    [dx_forward, dy_left, dyaw] (m, m, rad), the yaw difference not wrapped (odometry yaw
+    is continuous).
+    """
+    d = np.asarray(curr, dtype=np.float64) - np.asarray(prev, dtype=np.float64)
+    c, s = np.cos(prev[..., 2]), np.sin(prev[..., 2])
+    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], d[..., 2]], -1)
+
+
+def compose(poses: np.ndarray, increments: np.ndarray) -> np.ndarray:
+    """Apply body-frame increments to poses.
+
+    poses: (N, 3) world poses [x, y, yaw] (m, rad); increments: (N, 3) or (3,)
+    [dx_forward, dy_left, dyaw] in each pose's own frame. Returns (N, 3) world poses.
+    """
+    inc = np.broadcast_to(increments, poses.shape)
+    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
+    out = np.empty_like(poses)
+    out[:, 0] = poses[:, 0] + c * inc[:, 0] - s * inc[:, 1]
+    out[:, 1] = poses[:, 1] + s * inc[:, 0] + c * inc[:, 1]
+    out[:, 2] = poses[:, 2] + inc[:, 2]
+    return out
+
+
+def motion_noise_sigma(
+    increment: np.ndarray,
+    xy_frac: float,
+    yaw_frac: float,
+    yaw_per_m: float = 0.0,
+    xy_floor: float = 0.0,
+    yaw_floor: float = 0.0,
+) -> np.ndarray:
+    """(3,) noise std [x, y, yaw] (m, m, rad) of one step, in proportion to the motion.
+
+    increment: (3,) [dx, dy, dyaw] body-frame odometry step (m, rad). The paper's model is
+    ``xy_frac = yaw_frac = 0.1`` (std one tenth of the motion), so a car standing still
+    gets no noise and does not drift.
+    """
+    dist = float(np.hypot(increment[0], increment[1]))
+    s_xy = xy_frac * dist + xy_floor
+    s_yaw = yaw_frac * abs(float(increment[2])) + yaw_per_m * dist + yaw_floor
+    return np.array([s_xy, s_xy, s_yaw])
+
+
+def predict(
+    particles: np.ndarray, increment: np.ndarray, sigma: np.ndarray, rng: np.random.Generator
+) -> np.ndarray:
+    """Sample the motion model: each particle moves by ``increment`` plus Gaussian noise.
+
+    particles: (N, 3) world poses (m, rad); increment: (3,) body-frame step (m, rad);
+    sigma: (3,) noise std of the step's [dx, dy, dyaw]. Returns new (N, 3) poses. Draws
+    exactly ``3 N`` normals from ``rng`` (none when every sigma is 0), so runs replay.
+    """
+    _check_particles(particles)
+    if np.any(sigma > 0):
+        noise = rng.standard_normal(particles.shape) * sigma
+        return compose(particles, increment + noise)
+    return compose(particles, increment)
+
+
+def log_softmax_update(log_weights: np.ndarray, scores: np.ndarray, temperature: float) -> None:
+    """Posterior log-weights in place: ``log w + score / T``, normalised (log-sum-exp = 0).
+
+    log_weights, scores: (N,); the softmax of the correlation is the observation likelihood.
+    """
+    if not temperature > 0:
+        raise ParameterError(f"temperature must be > 0, got {temperature}")
+    log_weights += scores / temperature
+    log_weights -= log_weights.max()
+    log_weights -= np.log(np.exp(log_weights).sum())
+
+
+def softmax(x: np.ndarray) -> np.ndarray:
+    """(N,) probabilities ``exp(x) / sum(exp(x))``, computed without overflow."""
+    e = np.exp(x - np.max(x))
+    return e / e.sum()
+
+
+def effective_sample_size(weights: np.ndarray) -> float:
+    """N_eff = 1 / sum(w^2) of (N,) normalised weights; between 1 and N."""
+    return float(1.0 / np.sum(np.square(weights)))
+
+
+def resample_indices(
+    weights: np.ndarray,
+    method: Literal["stratified", "systematic"],
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """(N,) int64 indices of the particles drawn in proportion to (N,) normalised weights.
+
+    'stratified': one uniform draw in each of the N strata [i/N, (i+1)/N); 'systematic':
+    one draw shared by all strata. Both keep every particle of weight >= 1/N at least
+    once, and a particle of weight w between floor(N w) and ceil(N w) times
+    (systematic: exactly one of the two).
+    """
+    n = weights.shape[0]
+    if method == "stratified":
+        u = (np.arange(n) + rng.random(n)) / n
+    elif method == "systematic":
+        u = (np.arange(n) + rng.random()) / n
+    else:
+        raise ParameterError(f"unknown resampling method {method!r}")
+    cdf = np.cumsum(weights)
+    cdf[-1] = 1.0  # guard the last stratum against rounding
+    return np.searchsorted(cdf, u, side="right").astype(np.int64)
