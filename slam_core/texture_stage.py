@@ -171,20 +171,18 @@ def texture_metrics(
     Coverage: the share of road cells within ``radius_m`` of the path that got colour.
     Colour error: mean absolute RGB difference (0-255) over the covered road cells.
     """
-    gt_npy = dataset_root / "ground_truth_texture.npy"
-    gt_json = dataset_root / "ground_truth_texture.json"
-    mask_npy = dataset_root / "ground_truth_road_mask.npy"
-    if not (gt_npy.is_file() and gt_json.is_file()):
+    from slam_core.synth.groundtex import TRUTH_TEXTURE_META, read_ground_truth
+
+    if not (dataset_root / TRUTH_TEXTURE_META).is_file():
         return None
-    truth = np.load(gt_npy)
-    meta = json.loads(gt_json.read_text())
-    road = np.load(mask_npy) if mask_npy.is_file() else np.ones(truth.shape[:2], bool)
-    res = float(meta["resolution"])
-    ox, oy = (float(v) for v in meta["origin"])
-    north_up = str(meta.get("row0", "")).startswith("north")
-    rows, cols = np.nonzero(road)
-    yi = (truth.shape[0] - 1 - rows) if north_up else rows
-    centres = np.column_stack([ox + (cols + 0.5) * res, oy + (yi + 0.5) * res])
+    _, truth = read_ground_truth(dataset_root)
+    res = truth.resolution_m
+    rows, cols = np.nonzero(truth.road)
+    height = truth.road.shape[0]
+    # Row 0 is north: cell (r, c) is world cell (i0 + c, j0 + H - 1 - r).
+    centres = np.column_stack(
+        [(truth.i0 + cols + 0.5) * res, (truth.j0 + height - 1 - rows + 0.5) * res]
+    )
     near = _within(centres, path_xy, radius_m)
     centres, rows, cols = centres[near], rows[near], cols[near]
     sampled, covered = _sample_texture(texture, centres)
@@ -195,7 +193,7 @@ def texture_metrics(
         "truth_resolution_m": res,
     }
     if covered.any():
-        diff = np.abs(sampled[covered] - truth[rows[covered], cols[covered]].astype(float))
+        diff = np.abs(sampled[covered] - truth.rgb[rows[covered], cols[covered]].astype(float))
         result["colour_mae"] = float(diff.mean())
         result["colour_mae_per_channel"] = [float(v) for v in diff.mean(axis=0)]
     return result

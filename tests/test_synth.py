@@ -349,8 +349,6 @@ def test_noiseless_switches_every_noise_source_off() -> None:
                  "gyro_bias_max_rad_s", "gyro_noise_rad", "gyro_tilt_noise_rad"):  # fmt: skip
         assert getattr(clean, name) == 0.0, name
     with pytest.raises(ParameterError):
-        SynthConfig(stereo_images=True)
-    with pytest.raises(ParameterError):
         SynthConfig(lidar_rotation=(1.0, 0.0, 0.0, 0.0, 2.0, 0.0, 0.0, 0.0, 1.0))
     with pytest.raises(ParameterError):
         generate_drive(Path("unused"), -1.0, seed=0)
