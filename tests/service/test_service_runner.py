@@ -208,3 +208,57 @@ def test_sweeper_resends_the_step_of_a_stalled_job_only(
     assert advance_job(ctx, job["id"], 1) == "duplicate"
     ctx.jobs.update(job["id"], state="canceled")
     assert job["id"] not in ctx.jobs.active_ids()
+
+
+@pytest.fixture(scope="session")
+def stereo_drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from slam_core.synth import SynthConfig, generate_drive
+
+    out = tmp_path_factory.mktemp("stereo") / "drive"
+    generate_drive(out, 32.0, seed=4, config=SynthConfig(stereo_images=True))
+    return out
+
+
+def test_texture_stage_in_chunks_matches_an_uninterrupted_run(
+    ctx: WorkerContext, stereo_drive: Path, tmp_path: Path
+) -> None:
+    """Two texture steps (25 pairs each), a step re-run as after a kill, and the texture,
+    frames and video still equal those of ``run_slam`` on the same drive."""
+    import zipfile
+
+    from slam_core.config import RunParams
+    from slam_core.pipeline import run_slam
+
+    params = {"particles": 20, "seed": 3, "frame_every": 400}
+    shutil.copytree(stereo_drive, ctx.storage.dataset_data("ds_stereo"))
+    job = ctx.jobs.create(owner="tester", dataset_id="ds_stereo", params=params, chunk_scans=1000)
+    step = 0
+    while True:
+        record = ctx.jobs.get(job["id"])
+        assert record is not None
+        if record["stage"] == "texture" and record["steps_done"] > record["stage_step0"]:
+            stages.texture_chunk(ctx, record)  # the second texture step's work, then "killed"
+        outcome = advance_job(ctx, job["id"], step)
+        if outcome != "advanced":
+            break
+        step = _sent(ctx)[-1][2]
+    final = ctx.jobs.get(job["id"])
+    assert final is not None and final["state"] == "succeeded", final
+    assert [s for s, _, _ in _sent(ctx)].count("texture") == 2
+    reference = tmp_path / "reference"
+    summary = run_slam(stereo_drive, reference, RunParams(**params), progress=False)
+    assert summary["texture"]["metrics"]["coverage"] > 0.3
+    names = {a["name"] for a in final["artifacts"]}
+    assert {
+        "texture.png",
+        "texture.npy",
+        "occupancy_texture.png",
+        "slam.mp4",
+        "frames.zip",
+    } <= names
+    for name in ("texture.npy", "texture.png", "occupancy.npy", "trajectory.tum", "slam.mp4"):
+        assert sha256_file(ctx.storage.artifact_path(job["id"], name)) == sha256_file(
+            reference / name
+        ), name
+    with zipfile.ZipFile(ctx.storage.artifact_path(job["id"], "frames.zip")) as zf:
+        assert sorted(zf.namelist()) == sorted(p.name for p in (reference / "frames").iterdir())
