@@ -33,6 +33,8 @@ SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "carmen"
 DRIFT = DriftModel(scale_error=0.02, yaw_bias=0.002, distance_noise=0.02, yaw_noise=0.002)
 
 # Indoor laser logs: 5 cm cells, near returns kept, the 80 m "no return" already removed.
+# Scans are ~1 m and up to ~40 deg apart, so the yaw search is wider than the car's
+# default and its prior looser (chosen by a sweep on aces seed 0, see bench/RESULTS.md).
 PARAMS: dict[str, Any] = {
     "particles": 100,
     "resolution": 0.05,
@@ -40,6 +42,10 @@ PARAMS: dict[str, Any] = {
     "max_range": 40.0,
     "update_distance": 0.0,
     "update_yaw": 0.0,
+    "yaw_offsets": 10,
+    "yaw_step_deg": 0.3,
+    "yaw_sigma_deg": 2.0,
+    "offset_sigma": 0.15,
 }
 
 

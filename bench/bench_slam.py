@@ -153,12 +153,15 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "defaults, map from best particle": {"map_update_from": "best"},
     "defaults, temperature 1": {"temperature": 1.0},
     "defaults, 1 m cells": {"resolution": 1.0},
+    "defaults, 200 particles": {"particles": 200},
 }
 
 
 def cmd_ablation(args: argparse.Namespace, overrides: dict[str, Any]) -> list[dict[str, Any]]:
     rows = []
     for name, variant in VARIANTS.items():
+        if args.only and not any(o in name for o in args.only):
+            continue
         ratios = []
         for seed in args.seeds:
             drive = ensure_drive(args.cache, args.accuracy_duration, seed)
@@ -183,6 +186,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sweep-duration", type=float, default=120.0)
     parser.add_argument("--accuracy-duration", type=float, default=600.0)
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    parser.add_argument("--only", nargs="+", help="ablation: variants whose name has one of these")
     parser.add_argument("--set", action="append", default=[], help="RunParams key=JSON value")
     parser.add_argument("--json", type=Path, help="also write the rows to this file")
     args = parser.parse_args(argv)

@@ -222,7 +222,6 @@ def correlate(
     n_yaw = yaw_offsets.shape[0]
     width = 2 * k + 1
     inv_res = 1.0 / resolution
-    n_pts = points.shape[0]
     for n in prange(n_particles):
         px = particles[n, 0]
         py = particles[n, 1]
