@@ -42,8 +42,9 @@ print(json.dumps({"generate_s": time.perf_counter() - t0,
 
 
 def _run(code: str, *args: str) -> dict[str, float]:
-    out = subprocess.run([sys.executable, "-c", code, *args], check=True, capture_output=True,
-                         text=True)
+    out = subprocess.run(
+        [sys.executable, "-c", code, *args], check=True, capture_output=True, text=True
+    )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -65,21 +66,29 @@ def main() -> None:
     _run(GEN, str(work / "warm"), "5", str(args.seed))
     shutil.rmtree(work / "warm", ignore_errors=True)
     gen10 = _run(GEN, str(ten), "600", str(args.seed))
-    print(f"generate 600 s drive:  {gen10['generate_s']:.1f} s  "
-          f"(peak RSS {gen10['peak_rss_mb']:.0f} MB; target < 120 s)")
+    print(
+        f"generate 600 s drive:  {gen10['generate_s']:.1f} s  "
+        f"(peak RSS {gen10['peak_rss_mb']:.0f} MB; target < 120 s)"
+    )
     gen_full = _run(GEN, str(full), "1160", str(args.seed))
-    print(f"generate 1160 s drive: {gen_full['generate_s']:.1f} s  "
-          f"(peak RSS {gen_full['peak_rss_mb']:.0f} MB)")
+    print(
+        f"generate 1160 s drive: {gen_full['generate_s']:.1f} s  "
+        f"(peak RSS {gen_full['peak_rss_mb']:.0f} MB)"
+    )
     size = sum(p.stat().st_size for p in full.rglob("*") if p.is_file()) / 1e6
     t = time.perf_counter()
     load = _run(LOAD, str(full))
     wall = time.perf_counter() - t
-    print(f"load 1160 s drive:     {load['load_s']:.2f} s for {load['scans']} scans x "
-          f"{load['beams']} beams, {load['fog_rows']} gyro rows, {size:.0f} MB on disk "
-          f"(target < 10 s)")
+    print(
+        f"load 1160 s drive:     {load['load_s']:.2f} s for {load['scans']} scans x "
+        f"{load['beams']} beams, {load['fog_rows']} gyro rows, {size:.0f} MB on disk "
+        f"(target < 10 s)"
+    )
     print(f"dead reckoning:        {load['dead_reckoning_s']:.2f} s")
-    print(f"peak memory (load):    {load['peak_rss_mb']:.0f} MB (target < 1024 MB); "
-          f"process wall {wall:.1f} s incl. imports {load['import_s']:.2f} s")
+    print(
+        f"peak memory (load):    {load['peak_rss_mb']:.0f} MB (target < 1024 MB); "
+        f"process wall {wall:.1f} s incl. imports {load['import_s']:.2f} s"
+    )
 
 
 if __name__ == "__main__":
