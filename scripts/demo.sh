@@ -27,7 +27,7 @@ docker compose run --rm -T --no-deps --user "$(id -u):$(id -g)" \
     -e NUMBA_CACHE_DIR=/tmp/numba -e MPLCONFIGDIR=/tmp/mpl -e HOME=/tmp \
     -v "$OUT:/out" --entrypoint /bin/sh api -c "
     set -e
-    slam synth /tmp/demo-drive --duration $DURATION --seed 3 --stereo --quiet
+    slam synth /tmp/demo-drive --duration $DURATION --seed 3 --quiet
     slam submit /tmp/demo-drive --server http://api:8000 --key '$KEY' --wait --out /out
     python3 - <<'PY'
 import json

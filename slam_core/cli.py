@@ -206,7 +206,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("out")
     p.add_argument("--duration", type=float, default=300.0, help="seconds (default 300)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--stereo", action="store_true", help="also render stereo image pairs")
+    p.add_argument(
+        "--stereo",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="render stereo image pairs (about 1 per second) and the true ground colour "
+        "(default: on; --no-stereo for lidar, encoders and gyro only)",
+    )
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_synth)
 
