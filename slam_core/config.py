@@ -21,8 +21,9 @@ LOG4 = math.log(4.0)
 class RunParams(BaseModel):
     """Everything a SLAM run takes. Distances in metres, angles in radians unless named ``_deg``.
 
-    Defaults are the configuration that met the accuracy and speed targets on generated
-    drives (see ``bench/RESULTS.md``); the paper's own settings are noted per field.
+    Defaults are the best-measured configuration on generated drives (speed, accuracy and
+    the variants tried are in ``bench/RESULTS.md``); the paper's own settings are noted
+    per field.
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
@@ -85,6 +86,23 @@ class RunParams(BaseModel):
         gt=0.0,
         description="Gaussian prior (deg) on the yaw offset, in correlation units (points); "
         "None: no prior.",
+    )
+    heading_sigma_deg: float | None = Field(
+        None,
+        gt=0.0,
+        description=(
+            "Gyro heading prior (deg), in correlation units (points): each particle's "
+            "heading after a yaw offset is penalised by its offset from the odometry "
+            "heading plus a reference correction that follows the estimate only slowly "
+            "(over heading_distance metres), so the map cannot turn the estimate faster "
+            "than the gyro drifts. None: off."
+        ),
+    )
+    heading_distance: float = Field(
+        50.0,
+        gt=0.0,
+        description="Distance (m) over which the heading prior's reference correction "
+        "relaxes towards the estimate (leaky average).",
     )
     move_to_best: bool = Field(
         True, description="Move each particle to its best offset (course method)."

@@ -157,6 +157,8 @@ class SlamEngine:
         self._best_score = np.zeros(n)
         self._best_offset = np.zeros((n, 3), dtype=np.int64)
         self._scratch = kernels.correlation_scratch(n, params.offsets_k)
+        n_pen = n if params.heading_sigma_deg is not None else 0
+        self._yaw_penalty = np.zeros((n_pen, len(self._yaw_offsets)))
         self._support = np.ones(inputs.ranges.shape[1], dtype=np.int32)
         self._points = np.zeros((inputs.ranges.shape[1], 2), dtype=np.float64)
         self._z_min = -np.inf if params.z_min is None else params.z_min
@@ -175,6 +177,8 @@ class SlamEngine:
         self.timings = dict.fromkeys(TIMING_KEYS, 0.0)
         self._last_rate = np.zeros(3)  # last good odometry velocity (m/s, m/s, rad/s)
         self._since_update = np.zeros(2)  # distance (m) and turn (rad) since last update
+        # heading prior: reference (estimate yaw - odometry yaw), a leaky average (rad)
+        self._heading_ref = np.zeros(1)
         self._still = False  # scratch: the current scan's odometry did not move
 
     # --- progress ----------------------------------------------------------------------
@@ -272,6 +276,10 @@ class SlamEngine:
             self.timings["resampling"] += time.perf_counter() - t2
         t3 = time.perf_counter()
         self._map_scan(pose, points)
+        if p.heading_sigma_deg is not None:
+            gain = 1.0 - np.exp(-min(self._since_update[0], 1e6) / p.heading_distance)
+            off = float(np.angle(np.exp(1j * (pose[2] - self._odo[i, 2]))))
+            self._heading_ref[0] += gain * (off - self._heading_ref[0])
         self._since_update[:] = 0.0
         self.timings["mapping"] += time.perf_counter() - t3
 
@@ -298,6 +306,12 @@ class SlamEngine:
             )
         else:
             support[:] = 1
+        if p.heading_sigma_deg is not None:
+            err = np.angle(
+                np.exp(1j * (self.particles[:, 2] - self._odo[i, 2] - self._heading_ref[0]))
+            )
+            sig = np.deg2rad(p.heading_sigma_deg)
+            self._yaw_penalty[:] = (err[:, None] + self._yaw_offsets[None, :]) ** 2 / (2.0 * sig**2)
         kernels.correlate(
             self.particles,
             points,
@@ -314,6 +328,7 @@ class SlamEngine:
             self._best_score,
             self._best_offset,
             self._scratch,
+            self._yaw_penalty,
         )
         t1 = time.perf_counter()
         if p.move_to_best:
@@ -420,6 +435,7 @@ class SlamEngine:
             "timings": np.array([self.timings[k] for k in TIMING_KEYS]),
             "last_rate": self._last_rate.copy(),
             "since_update": self._since_update.copy(),
+            "heading_ref": self._heading_ref.copy(),
         }
         d.update(self.grid.state_dict())
         return d
@@ -450,6 +466,10 @@ class SlamEngine:
         self.timings = {k: float(v) for k, v in zip(TIMING_KEYS, d["timings"], strict=True)}
         self._last_rate = np.array(d["last_rate"], dtype=np.float64)
         self._since_update = np.array(d["since_update"], dtype=np.float64)
+        if "heading_ref" in d:
+            self._heading_ref = np.array(d["heading_ref"], dtype=np.float64)
+        else:
+            self._heading_ref = np.zeros(1)
         self.grid = TiledGrid.from_state_dict(d)
 
     def save_state(self, path: str | Path) -> Path:

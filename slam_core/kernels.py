@@ -201,6 +201,7 @@ def correlate(
     best_score: np.ndarray,
     best_offset: np.ndarray,
     scratch: np.ndarray,
+    yaw_penalty: np.ndarray,
 ) -> None:
     """Best map correlation of the scan around each particle, and where it is.
 
@@ -210,7 +211,9 @@ def correlate(
     3 x 3 xy offsets around the best of those at every other yaw offset.
 
     The score of an offset is the number of points on occupied cells (log-odds > 0) minus
-    ``prior[j, dy + k, dx + k]`` (a (Y, 2k+1, 2k+1) penalty on the offset). Only points with
+    ``prior[j, dy + k, dx + k]`` (a (Y, 2k+1, 2k+1) penalty on the offset) minus
+    ``yaw_penalty[n, j]`` ((N, Y) float64, or (0, Y): none; a per-particle penalty on the
+    particle's heading after yaw offset j, e.g. a heading prior from the gyro). Only points with
     ``support[p] != 0`` ((P,) int32) count: the same points for every particle and offset
     (see ``support_mask``).
     Outputs:
@@ -222,6 +225,7 @@ def correlate(
     n_yaw = yaw_offsets.shape[0]
     width = 2 * k + 1
     inv_res = 1.0 / resolution
+    per_particle = yaw_penalty.shape[0] > 0
     for n in prange(n_particles):
         px = particles[n, 0]
         py = particles[n, 1]
@@ -236,9 +240,10 @@ def correlate(
         top = -np.inf
         bx = 0
         by = 0
+        pen0 = yaw_penalty[n, 0] if per_particle else 0.0
         for a in range(width):
             for b in range(width):
-                v = (acc[a * width + b] >> 16) - prior[0, a, b]
+                v = (acc[a * width + b] >> 16) - prior[0, a, b] - pen0
                 if v > top:
                     top = v
                     bx = b - k
@@ -248,6 +253,7 @@ def correlate(
         bj = 0
         acc3 = scratch[n, width * width + 16 : width * width + 25]
         for j in range(1, n_yaw):
+            penj = yaw_penalty[n, j] if per_particle else 0.0
             acc3[:] = 0
             _window_counts(
                 px, py, particles[n, 2] + yaw_offsets[j], points, inv_res, cx, cy, 1, shift,
@@ -260,7 +266,7 @@ def correlate(
                     if abs(ox) > k or abs(oy) > k:
                         continue
                     v = float(acc3[a * 3 + b] >> 16)
-                    v -= prior[j, oy + k, ox + k]
+                    v -= prior[j, oy + k, ox + k] + penj
                     if v > top:
                         top = v
                         bx = ox

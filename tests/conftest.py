@@ -2,17 +2,13 @@
 
 from __future__ import annotations
 
-import os
 import shutil
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
-
-REPO = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("SLAM_SHARED", REPO.parent / "shared"))
-REAL_PARAM = SHARED / "data" / "kaist" / "param"
+from shared_paths import REAL_PARAM
 
 
 @pytest.fixture(scope="session")

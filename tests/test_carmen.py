@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SHARED
+from shared_paths import SHARED
 
 from slam_core.errors import DatasetError
 from slam_core.io.carmen import is_carmen_log, read_carmen

@@ -195,7 +195,7 @@ def test_correlation_kernel_matches_numpy(support_mode: bool) -> None:
     kernels.correlate(
         particles, points, np.zeros(1), k, grid.resolution, grid.shift, grid.table, grid.ty0,
         grid.tx0, grid.pool, np.zeros((1, 2 * k + 1, 2 * k + 1)), support, best, offset,
-        kernels.correlation_scratch(20, k),
+        kernels.correlation_scratch(20, k), np.zeros((0, 1)),
     )  # fmt: skip
     for n in range(20):
         top, a, b = _reference_best(grid, particles[n], points, k, support != 0)

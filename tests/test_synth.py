@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from shared_paths import REAL_PARAM
 
 from slam_core.calibration import EncoderParams
 from slam_core.errors import ParameterError
@@ -18,9 +19,6 @@ from slam_core.synth.config import KAIST_LIDAR_ROTATION, KAIST_LIDAR_TRANSLATION
 from slam_core.synth.csvwrite import csv_bytes
 from slam_core.synth.raycast import _hit_box, beam_directions, box_table, build_grid, cast_scans
 
-REAL_PARAM = Path(__file__).resolve().parents[2] / "shared" / "data" / "kaist" / "param"
-if not REAL_PARAM.is_dir():
-    REAL_PARAM = Path("/work/shared/data/kaist/param")
 SENSOR_FILES = ("lidar.csv", "encoder.csv", "fog.csv")
 PARAM_NAMES = (
     "EncoderParameter.txt",

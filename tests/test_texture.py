@@ -5,7 +5,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import SHARED
+from shared_paths import SHARED
 
 from slam_core.io.paramfiles import read_calibration
 from slam_core.texture import (

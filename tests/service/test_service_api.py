@@ -134,9 +134,9 @@ def test_resumable_upload_registers_dataset_with_facts(
 
 
 def test_a_carmen_log_is_a_dataset(api_url: str, storage_snapshot: None) -> None:
-    log = (
-        Path(__file__).resolve().parents[3] / "shared" / "data" / "carmen" / "aces-corrected.log.gz"
-    )
+    from shared_paths import CARMEN
+
+    log = CARMEN / "aces-corrected.log.gz"
     response = _post_archive(api_url, log.read_bytes())
     assert response.status_code == 201, response.text
     body = response.json()
