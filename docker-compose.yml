@@ -10,11 +10,19 @@ x-slam-env: &slam-env
   SLAM_STORAGE_ROOT: /data
   SLAM_API_KEYS: ${SLAM_API_KEYS:-demo-key}
   SLAM_CHUNK_SCANS: ${SLAM_CHUNK_SCANS:-2000}
+  # How soon work of a killed worker is taken up again: the broker redelivers an unacked
+  # chunk after the visibility timeout; the sweeper re-sends a job idle for STALL_AFTER.
+  SLAM_VISIBILITY_TIMEOUT_S: ${SLAM_VISIBILITY_TIMEOUT_S:-600}
+  SLAM_STALL_AFTER_S: ${SLAM_STALL_AFTER_S:-900}
+  SLAM_SWEEP_INTERVAL_S: ${SLAM_SWEEP_INTERVAL_S:-30}
+  SLAM_LOCK_TTL_S: ${SLAM_LOCK_TTL_S:-30}
 
 services:
   redis:
     image: ${REDIS_IMAGE:-redis:7}
-    command: ["redis-server", "--appendonly", "yes", "--appendfsync", "everysec", "--dir", "/data"]
+    # Protected mode would refuse the other containers (no password on a private network).
+    command: ["redis-server", "--appendonly", "yes", "--appendfsync", "everysec", "--dir", "/data",
+              "--protected-mode", "no"]
     volumes:
       - redis-data:/data
     healthcheck:

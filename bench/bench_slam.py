@@ -154,6 +154,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "defaults, temperature 1": {"temperature": 1.0},
     "defaults, 1 m cells": {"resolution": 1.0},
     "defaults, 200 particles": {"particles": 200},
+    "defaults, heading prior 0.2 deg / 25 m": {"heading_sigma_deg": 0.2, "heading_distance": 25.0},
 }
 
 

@@ -95,11 +95,12 @@ class RunParams(BaseModel):
             "heading after a yaw offset is penalised by its offset from the odometry "
             "heading plus a reference correction that follows the estimate only slowly "
             "(over heading_distance metres), so the map cannot turn the estimate faster "
-            "than the gyro drifts. None: off."
+            "than the gyro drifts. None: off (default; 0.2 with heading_distance 25 meets "
+            "the 10-minute target but fails the large-gyro-bias tests, bench/RESULTS.md)."
         ),
     )
     heading_distance: float = Field(
-        50.0,
+        25.0,
         gt=0.0,
         description="Distance (m) over which the heading prior's reference correction "
         "relaxes towards the estimate (leaky average).",

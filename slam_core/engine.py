@@ -14,9 +14,13 @@ Per scan ``i`` (odometry pose ``o_i``, the dead-reckoned trajectory at the scan 
    update, and if the scan has at least ``min_points`` valid returns: correlation of the
    scan with the map over ``(2k+1)^2`` xy offsets (then 3 x 3 around the best one at each
    of the ``2 yaw_offsets`` yaw offsets) around each particle, minus a Gaussian prior on
-   the offset, optionally moving each particle to its best offset; weights
-   ``w ~ w exp(c / T)``. Standing still therefore neither sharpens the weights on one
-   repeated view nor saturates the map; spacing updates (as GMapping does) also keeps
+   the offset and (``heading_sigma_deg``) a gyro heading prior per particle: its heading
+   after the yaw offset, minus the odometry heading and a reference correction (a leaky
+   average of estimate minus odometry heading over ``heading_distance`` metres), is
+   penalised ``err^2 / (2 sigma^2)``, so the map cannot bend the heading away from the
+   gyro faster than the reference follows; optionally moving each particle to its best
+   offset; weights ``w ~ w exp(c / T)``. Standing still therefore neither sharpens the
+   weights on one repeated view nor saturates the map; spacing updates (as GMapping does) also keeps
    the cell-quantised correlation from random-walking the pose at 100 Hz;
 3. the pose estimate (best particle, or weighted mean) is recorded and the scan is traced
    into the map from it; resampling (stratified or systematic) when N_eff < threshold N.

@@ -153,11 +153,12 @@ def test_slam_beats_dead_reckoning(world: tuple[SlamInputs, Trajectory]) -> None
     assert grid.n_tiles > 0
 
 
+@pytest.mark.parametrize("extra", [{}, {"heading_sigma_deg": 0.2, "heading_distance": 20.0}])
 def test_chunked_run_with_restore_is_bit_identical(
-    world: tuple[SlamInputs, Trajectory], tmp_path: Path
+    world: tuple[SlamInputs, Trajectory], tmp_path: Path, extra: dict[str, float]
 ) -> None:
     inputs, _ = world
-    params = RunParams(**{**FAST, "scan_stride": 2, "particles": 20})
+    params = RunParams(**{**FAST, "scan_stride": 2, "particles": 20, **extra})
     whole = SlamEngine(inputs, params)
     whole.run()
     traj_a, grid_a, stats_a = whole.result()
@@ -274,3 +275,18 @@ def test_generated_city_drive_beats_dead_reckoning(tmp_path: Path) -> None:
     dr = trajectory_error(engine.odometry_at_scans(), ds.ground_truth)["aligned"]["rmse"]  # type: ignore[index]
     assert dr > 1.0, dr
     assert slam < 0.5 * dr and slam < 0.6, (slam, dr)
+
+
+def test_heading_prior_beats_dead_reckoning(world: tuple[SlamInputs, Trajectory]) -> None:
+    """The gyro heading prior (off by default) still beats dead reckoning on the loop.
+
+    The loop's gyro has a large bias, which the prior partly resists: 0.67 m here against
+    about 0.3 m without it (bench/RESULTS.md), hence the looser bound.
+    """
+    inputs, gt = world
+    engine = SlamEngine(inputs, RunParams(**FAST, heading_sigma_deg=0.2))
+    engine.run()
+    slam = _rmse_aligned(engine.trajectory().xy, gt.xy)
+    dr = _rmse_aligned(inputs.odometry.xy, gt.xy)
+    assert slam < 0.4 * dr, (slam, dr)
+    assert engine.state_dict()["heading_ref"].shape == (1,)

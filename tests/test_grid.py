@@ -202,3 +202,37 @@ def test_correlation_kernel_matches_numpy(support_mode: bool) -> None:
         assert best[n] == top
         # Ties go to the first offset in row-major (dy, dx) order, as np.argmax does.
         assert offset[n].tolist() == [b - k, a - k, 0]
+
+
+def test_correlation_per_particle_yaw_penalty() -> None:
+    """A per-particle yaw penalty is subtracted from the score and steers the yaw choice."""
+    rng = np.random.default_rng(5)
+    grid = TiledGrid(0.2, 8)
+    angles = np.linspace(-np.pi, np.pi, 400, endpoint=False)
+    walls = np.stack([12 * np.cos(angles), 7 * np.sin(angles)], axis=1)
+    _trace(grid, np.zeros(3), walls)
+    k, n = 2, 10
+    particles = np.column_stack([rng.normal(0, 0.1, n), rng.normal(0, 0.1, n), np.zeros(n)])
+    points = walls[::3]
+    support = np.ones(len(points), dtype=np.int32)
+    yaws = np.array([0.0, 0.01, -0.01])
+    prior = np.zeros((3, 2 * k + 1, 2 * k + 1))
+
+    def run(penalty: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        best, offset = np.zeros(n), np.zeros((n, 3), dtype=np.int64)
+        kernels.correlate(
+            particles, points, yaws, k, grid.resolution, grid.shift, grid.table, grid.ty0,
+            grid.tx0, grid.pool, prior, support, best, offset,
+            kernels.correlation_scratch(n, k), penalty,
+        )  # fmt: skip
+        return best, offset
+
+    base_best, base_off = run(np.zeros((0, 3)))
+    same_best, same_off = run(np.full((n, 3), 2.5))
+    assert np.array_equal(same_best, base_best - 2.5)
+    assert np.array_equal(same_off, base_off)
+    # Forbid yaw offset 0 and -0.01 for every particle: all pick +0.01.
+    pen = np.zeros((n, 3))
+    pen[:, [0, 2]] = 1e6
+    _, off = run(pen)
+    assert np.all(off[:, 2] == 1)

@@ -43,6 +43,11 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
         SLAM_API_KEYS=API_KEY,
         SLAM_CHUNK_SCANS=str(CHUNK_SCANS),
         COMPOSE_PROJECT_NAME=PROJECT,
+        # Short recovery times so a killed worker's chunk comes back within seconds.
+        SLAM_VISIBILITY_TIMEOUT_S="20",
+        SLAM_STALL_AFTER_S="30",
+        SLAM_SWEEP_INTERVAL_S="5",
+        SLAM_LOCK_TTL_S="9",
     )
     url = f"http://127.0.0.1:{port}"
     stack = Stack(env=env, url=url, client=SlamClient(url, API_KEY))
@@ -73,7 +78,7 @@ def dataset(stack: Stack, drive: Path) -> dict[str, Any]:
 
 
 @pytest.fixture(scope="session")
-def reference(drive: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, str]:
+def reference(drive: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     """SHA-256 of each artefact of an uninterrupted in-process run with the jobs' params."""
     from service.storage import sha256_file
     from slam_core.config import RunParams
@@ -81,4 +86,7 @@ def reference(drive: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str
 
     out = tmp_path_factory.mktemp("compose-reference")
     run_slam(drive, out, RunParams(**JOB_PARAMS), progress=False)
-    return {p.name: sha256_file(p) for p in out.iterdir() if p.name != "summary.json"}
+    files = {p.name: sha256_file(p) for p in out.iterdir() if p.is_file()}
+    files.pop("summary.json")  # holds timings
+    frames = {p.name: sha256_file(p) for p in sorted((out / "frames").glob("*.png"))}
+    return {"files": files, "frames": frames}

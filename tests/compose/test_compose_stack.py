@@ -6,7 +6,9 @@ seed, whatever was killed or restarted on the way.
 
 from __future__ import annotations
 
+import hashlib
 import time
+import zipfile
 from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
@@ -43,10 +45,13 @@ def _new_job(stack: Stack, dataset: dict[str, Any]) -> str:
     return str(job["id"])
 
 
-def _assert_identical(stack: Stack, job_id: str, out: Path, reference: dict[str, str]) -> None:
+def _assert_identical(stack: Stack, job_id: str, out: Path, reference: dict[str, Any]) -> None:
     stack.client.download(job_id, out)
-    for name, digest in reference.items():
+    for name, digest in reference["files"].items():
         assert sha256_file(out / name) == digest, f"{name} differs from the uninterrupted run"
+    with zipfile.ZipFile(out / "frames.zip") as zf:
+        frames = {n: hashlib.sha256(zf.read(n)).hexdigest() for n in sorted(zf.namelist())}
+    assert frames == reference["frames"], "the frames differ from the uninterrupted run"
 
 
 def _assert_each_step_once(stack: Stack, job_id: str) -> None:
@@ -55,9 +60,9 @@ def _assert_each_step_once(stack: Stack, job_id: str) -> None:
 
 
 def test_upload_run_download(
-    stack: Stack, dataset: dict[str, Any], reference: dict[str, str], tmp_path: Path
+    stack: Stack, dataset: dict[str, Any], reference: dict[str, Any], tmp_path: Path
 ) -> None:
-    assert dataset["facts"]["lidar"]["scans"] > 0
+    assert dataset["facts"]["scans"] > 0
     job_id = _new_job(stack, dataset)
     job = _wait_for(stack, job_id, lambda j: j["state"] == "succeeded")
     assert job["progress"] == pytest.approx(100.0)
@@ -68,7 +73,7 @@ def test_upload_run_download(
 
 
 def test_worker_sigkill_mid_job(
-    stack: Stack, dataset: dict[str, Any], reference: dict[str, str], tmp_path: Path
+    stack: Stack, dataset: dict[str, Any], reference: dict[str, Any], tmp_path: Path
 ) -> None:
     job_id = _new_job(stack, dataset)
     _wait_for(stack, job_id, lambda j: j["chunks_done"] >= 2)
@@ -81,7 +86,7 @@ def test_worker_sigkill_mid_job(
 
 
 def test_redis_restart_mid_job(
-    stack: Stack, dataset: dict[str, Any], reference: dict[str, str], tmp_path: Path
+    stack: Stack, dataset: dict[str, Any], reference: dict[str, Any], tmp_path: Path
 ) -> None:
     job_id = _new_job(stack, dataset)
     _wait_for(stack, job_id, lambda j: j["chunks_done"] >= 2)
@@ -92,7 +97,7 @@ def test_redis_restart_mid_job(
 
 
 def test_api_restart_loses_nothing(
-    stack: Stack, dataset: dict[str, Any], reference: dict[str, str], tmp_path: Path
+    stack: Stack, dataset: dict[str, Any], reference: dict[str, Any], tmp_path: Path
 ) -> None:
     job_id = _new_job(stack, dataset)
     _wait_for(stack, job_id, lambda j: j["chunks_done"] >= 1)
@@ -104,7 +109,7 @@ def test_api_restart_loses_nothing(
 
 
 def test_two_workers_three_jobs(
-    stack: Stack, dataset: dict[str, Any], reference: dict[str, str], tmp_path: Path
+    stack: Stack, dataset: dict[str, Any], reference: dict[str, Any], tmp_path: Path
 ) -> None:
     stack.compose("up", "-d", "--wait", "--scale", "worker=2")
     try:
