@@ -199,14 +199,23 @@ def texture_metrics(
     return result
 
 
-def _within(points: np.ndarray, path_xy: np.ndarray, radius: float) -> np.ndarray:
-    """Mask of points within ``radius`` of any path vertex (path thinned to radius / 4)."""
-    from scipy.spatial import cKDTree
+def _within(
+    points: np.ndarray, path_xy: np.ndarray, radius: float, cell: float = 0.5
+) -> np.ndarray:
+    """Mask of (N, 2) points within ``radius`` m of the (M, 2) path, to about ``cell`` m.
 
-    keep = np.concatenate([[True], np.linalg.norm(np.diff(path_xy, axis=0), axis=1) > 0])
-    tree = cKDTree(path_xy[keep][:: max(1, int(len(path_xy) / 20000))])
-    dist, _ = tree.query(points, distance_upper_bound=radius)
-    return np.isfinite(dist)
+    The path is drawn into a raster of ``cell``-metre cells and a Euclidean distance
+    transform gives every cell its distance to the path.
+    """
+    lo = np.minimum(points.min(axis=0), path_xy.min(axis=0)) - radius - cell
+    hi = np.maximum(points.max(axis=0), path_xy.max(axis=0)) + radius + cell
+    shape = (int(np.ceil((hi[1] - lo[1]) / cell)) + 1, int(np.ceil((hi[0] - lo[0]) / cell)) + 1)
+    free = np.full(shape, 255, np.uint8)
+    px = np.round((path_xy - lo) / cell).astype(np.int32)
+    cv2.polylines(free, [px.reshape(-1, 1, 2)], False, 0, 1)
+    dist = cv2.distanceTransform(free, cv2.DIST_L2, cv2.DIST_MASK_PRECISE) * cell
+    cols, rows = np.round((points - lo) / cell).astype(np.int64).T
+    return dist[rows, cols] <= radius
 
 
 def _sample_texture(texture: TextureMap, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
