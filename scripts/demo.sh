@@ -29,15 +29,10 @@ docker compose run --rm -T --no-deps --user "$(id -u):$(id -g)" \
     set -e
     slam synth /tmp/demo-drive --duration $DURATION --seed 3 --quiet
     slam submit /tmp/demo-drive --server http://api:8000 --key '$KEY' --wait --out /out
-    python3 - <<'PY'
-import json
-s = json.load(open('/out/summary.json'))
-e = s.get('error') or {}
-slam, dr = e.get('slam', {}).get('aligned', {}), e.get('dead_reckoning', {}).get('aligned', {})
-if slam:
-    print(f\"trajectory error (RMSE after SE(2) alignment): SLAM {slam['rmse']:.2f} m, \"
-          f\"dead reckoning {dr.get('rmse', float('nan')):.2f} m\")
-PY
+    echo '== trajectory error of SLAM against the ground truth'
+    slam eval /out/trajectory.tum /tmp/demo-drive/ground_truth.tum
+    echo '== ... and of dead reckoning'
+    slam eval /out/dead_reckoning.tum /tmp/demo-drive/ground_truth.tum
 "
 echo "== artefacts in $OUT:"
 ls -1 "$OUT"
