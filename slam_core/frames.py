@@ -61,7 +61,9 @@ def render_frame(
     ``texture``: (RGB image north up, coverage mask, lower-left world corner, cell size)
     painted under free cells where it has colour.
     """
-    span = max(grid.table.shape) * grid.tile_size if grid.table.size else 1
+    # The size of the seen part (allocated tiles), not of the table with its growth slack.
+    rows, cols = np.nonzero(grid.table >= 0)
+    span = (max(np.ptp(rows), np.ptp(cols)) + 1) * grid.tile_size if rows.size else 1
     factor = 1
     while span / factor > max_side and factor < grid.tile_size:
         factor *= 2
@@ -72,7 +74,10 @@ def render_frame(
     img[lo < 0] = COLOURS["free"]
     if texture is not None and lo.size:
         _paint_texture(img, lo, origin, cell, *texture)
-    img[lo > 0] = COLOURS["occupied"]
+    occupied = (lo > 0).astype(np.uint8)
+    if factor <= 2:  # one-cell walls would vanish when the video scales the frame down
+        occupied = np.asarray(cv2.dilate(occupied, np.ones((2, 2), np.uint8)), np.uint8)
+    img[occupied > 0] = COLOURS["occupied"]
     img = img[::-1].copy()  # north up
 
     def to_px(xy: np.ndarray) -> np.ndarray:
