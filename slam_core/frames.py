@@ -73,7 +73,7 @@ def render_frame(
     img[:] = COLOURS["unknown"]
     img[lo < 0] = COLOURS["free"]
     if texture is not None and lo.size:
-        _paint_texture(img, lo, origin, cell, *texture)
+        paint_texture(img, origin, cell, *texture)
     occupied = (lo > 0).astype(np.uint8)
     if factor <= 2:  # one-cell walls would vanish when the video scales the frame down
         occupied = np.asarray(cv2.dilate(occupied, np.ones((2, 2), np.uint8)), np.uint8)
@@ -95,23 +95,30 @@ def render_frame(
     return img
 
 
-def _paint_texture(
+def paint_texture(
     img: np.ndarray,
-    lo: np.ndarray,
     origin: np.ndarray,
     cell: float,
     tex_rgb: np.ndarray,
     tex_mask: np.ndarray,
     tex_origin: tuple[float, float],
     tex_cell: float,
+    where: np.ndarray | None = None,
 ) -> None:
-    """Sample the texture (north-up image) at each map pixel's centre; paint where covered."""
-    rows, cols = np.mgrid[0 : lo.shape[0], 0 : lo.shape[1]]
+    """Paint the texture into a map picture, sampled at each pixel's centre.
+
+    img: (H, W, 3) RGB with row 0 = lowest y, pixels ``cell`` m from world ``origin``;
+    tex_*: ``TextureMap.mean_image`` (north up) and its cell size. Only pixels the texture
+    covers are painted, and of those only ``where`` ((H, W) bool) when given.
+    """
+    rows, cols = np.mgrid[0 : img.shape[0], 0 : img.shape[1]]
     x = origin[0] + (cols + 0.5) * cell
     y = origin[1] + (rows + 0.5) * cell
     tc = np.floor((x - tex_origin[0]) / tex_cell).astype(np.int64)
     tr = tex_rgb.shape[0] - 1 - np.floor((y - tex_origin[1]) / tex_cell).astype(np.int64)
     ok = (tc >= 0) & (tr >= 0) & (tc < tex_rgb.shape[1]) & (tr < tex_rgb.shape[0])
+    if where is not None:
+        ok &= where
     ok[ok] = tex_mask[tr[ok], tc[ok]]
     img[ok] = tex_rgb[tr[ok], tc[ok]]
 

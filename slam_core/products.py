@@ -19,7 +19,7 @@ import numpy as np
 
 from slam_core.engine import SlamEngine
 from slam_core.errors import SlamError
-from slam_core.frames import render_frame, write_png, write_preview, write_video
+from slam_core.frames import paint_texture, render_frame, write_png, write_preview, write_video
 from slam_core.io.dataset import Dataset
 from slam_core.texture import TextureParams
 from slam_core.texture_stage import (
@@ -114,17 +114,12 @@ def _overlay(out_dir: Path, occupancy_png: Path, builder: TextureBuilder) -> Pat
     info = json.loads((out_dir / "occupancy.json").read_text())
     res_png = float(info["resolution"]) * (info["shape"][1] / occ.shape[1])
     ox, oy = info["origin"]
-    rgb, mask, (tx, ty) = builder.texture.mean_image()
-    rows, cols = np.mgrid[0 : occ.shape[0], 0 : occ.shape[1]]
-    x = ox + (cols + 0.5) * res_png
-    y = oy + (occ.shape[0] - rows - 0.5) * res_png
-    tc = np.floor((x - tx) / builder.texture.resolution).astype(np.int64)
-    tr = rgb.shape[0] - 1 - np.floor((y - ty) / builder.texture.resolution).astype(np.int64)
-    ok = (tc >= 0) & (tr >= 0) & (tc < rgb.shape[1]) & (tr < rgb.shape[0])
-    ok[ok] = mask[tr[ok], tc[ok]]
-    free = occ.sum(axis=2) == 0  # free cells are black in occupancy.png
-    paint = ok & free
-    occ[paint] = rgb[tr[paint], tc[paint]][:, ::-1]
+    rgb, mask, tex_origin = builder.texture.mean_image()
+    picture = occ[::-1, :, ::-1].copy()  # RGB, row 0 = lowest y, as paint_texture takes
+    free = picture.sum(axis=2) == 0  # free cells are black in occupancy.png
+    paint_texture(picture, np.array([ox, oy]), res_png, rgb, mask, tex_origin,
+                  builder.texture.resolution, where=free)  # fmt: skip
+    occ = np.ascontiguousarray(picture[::-1, :, ::-1])
     path = out_dir / "occupancy_texture.png"
     cv2.imwrite(str(path), occ)
     return path
