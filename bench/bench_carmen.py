@@ -3,8 +3,10 @@
 Their poses are GMapping's corrected trajectory, a reference. Odometry is derived from it
 with stated errors (slam_core.odometry.DriftModel: distance scale error, gyro-like heading
 bias, distance noise, heading random walk), the engine runs on the real scans with that
-odometry, and the trajectory error (RMSE after SE(2) alignment, at the scan stamps) of SLAM
-and of the drifting odometry are printed for each log and seed.
+odometry, then the pose-graph back end (``loop_closure``, through
+``slam_core.backend.final_result`` as ``slam run`` and the worker do), and the trajectory
+error (RMSE after SE(2) alignment, at the scan stamps) of the filter alone, of the final
+trajectory and of the drifting odometry are printed for each log and seed.
 
     .venv/bin/python bench/bench_carmen.py [--seeds 0 1 2] [--maps-out docs/img]
 
@@ -21,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from slam_core.backend import final_result
 from slam_core.calibration import Extrinsic
 from slam_core.config import RunParams
 from slam_core.engine import SlamEngine, SlamInputs
@@ -34,7 +37,8 @@ DRIFT = DriftModel(scale_error=0.02, yaw_bias=0.002, distance_noise=0.02, yaw_no
 
 # Indoor laser logs: 5 cm cells, near returns kept, the 80 m "no return" already removed.
 # Scans are ~1 m and up to ~40 deg apart, so the yaw search is wider than the car's
-# default and its prior looser (chosen by a sweep on aces seed 0, see bench/RESULTS.md).
+# default and its prior looser; the likelihood field is narrower (walls are sharp at 5 cm);
+# the pose-graph back end closes the loops the filter's single map cannot (bench/RESULTS.md).
 PARAMS: dict[str, Any] = {
     "particles": 100,
     "resolution": 0.05,
@@ -46,10 +50,15 @@ PARAMS: dict[str, Any] = {
     "yaw_step_deg": 0.3,
     "yaw_sigma_deg": 2.0,
     "offset_sigma": 0.15,
+    "correlation": "field",
+    "field_sigma": 0.2,
+    "loop_closure": True,
 }
 
 
 def run_log(name: str, seed: int, params: dict[str, Any]) -> dict[str, Any]:
+    """The engine and then ``final_result`` (the back end when ``loop_closure``), exactly as
+    ``slam run`` does, on one log with drifting odometry of one seed."""
     log = read_carmen(SHARED / f"{name}-corrected.log.gz")
     odometry = odometry_path(log, DRIFT, seed).trajectory
     inputs = SlamInputs(
@@ -59,24 +68,32 @@ def run_log(name: str, seed: int, params: dict[str, Any]) -> dict[str, Any]:
         lidar_extrinsic=Extrinsic(np.eye(3), np.array([log.laser_offset_x, 0.0, LIDAR_HEIGHT_M])),
         odometry=odometry,
     )
-    engine = SlamEngine(inputs, RunParams(**{**params, "seed": seed}))
+    run_params = RunParams(**{**params, "seed": seed})
+    engine = SlamEngine(inputs, run_params)
     began = time.perf_counter()
     engine.run()
     seconds = time.perf_counter() - began
-    trajectory, grid, stats = engine.result()
+    began = time.perf_counter()
+    trajectory, grid, stats = final_result(engine, run_params)
+    backend_seconds = time.perf_counter() - began
     reference = log.reference
+    front = trajectory_error(engine.trajectory(), reference)["aligned"]
     slam = trajectory_error(trajectory, reference)["aligned"]
     dead = trajectory_error(engine.odometry_at_scans(), reference)["aligned"]
+    loops = stats.get("loop_closure", {})
     return {
         "log": name,
         "seed": seed,
         "scans": int(log.scan_t.shape[0]),
         "seconds": round(seconds, 2),
+        "backend_seconds": round(backend_seconds, 2),
+        "filter_rmse": front["rmse"],  # type: ignore[index]
         "slam_rmse": slam["rmse"],  # type: ignore[index]
         "dead_reckoning_rmse": dead["rmse"],  # type: ignore[index]
         "ratio": slam["rmse"] / dead["rmse"],  # type: ignore[index]
-        "resamples": stats.get("counters", {}).get("resamples"),
-        "engine": engine,
+        "loops": f"{loops.get('loops_active', '-')}/{loops.get('loops', '-')}",
+        "trajectory": trajectory,
+        "grid": grid,
     }
 
 
@@ -93,7 +110,8 @@ def main() -> None:
     print(f"drift model: {DRIFT}")
     print(f"run parameters: {params}")
     print(
-        f"{'log':6} {'seed':>4} {'scans':>6} {'time s':>7} {'SLAM m':>8} {'DR m':>8} {'ratio':>7}"
+        f"{'log':6} {'seed':>4} {'scans':>6} {'filter s':>8} {'back s':>7} {'filter m':>9} "
+        f"{'SLAM m':>8} {'DR m':>8} {'ratio':>7} {'loops':>8}"
     )
     rows = []
     for name in args.logs:
@@ -101,8 +119,9 @@ def main() -> None:
             r = run_log(name, seed, params)
             rows.append(r)
             print(
-                f"{name:6} {seed:4d} {r['scans']:6d} {r['seconds']:7.1f} {r['slam_rmse']:8.3f} "
-                f"{r['dead_reckoning_rmse']:8.3f} {r['ratio']:7.3f}",
+                f"{name:6} {seed:4d} {r['scans']:6d} {r['seconds']:8.1f} "
+                f"{r['backend_seconds']:7.1f} {r['filter_rmse']:9.3f} {r['slam_rmse']:8.3f} "
+                f"{r['dead_reckoning_rmse']:8.3f} {r['ratio']:7.3f} {r['loops']:>8}",
                 flush=True,
             )
             if args.maps_out is not None and seed == args.seeds[0]:
@@ -110,10 +129,9 @@ def main() -> None:
                 from slam_core.frames import write_png
 
                 args.maps_out.mkdir(parents=True, exist_ok=True)
-                traj, grid, _ = r["engine"].result()
                 write_png(
                     args.maps_out / f"carmen_{name}.png",
-                    map_image(grid.to_dense(), {"path": traj.xy}),
+                    map_image(r["grid"].to_dense(), {"path": r["trajectory"].xy}),
                 )
     for name in args.logs:
         sel = [r for r in rows if r["log"] == name]

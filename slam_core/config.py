@@ -64,14 +64,20 @@ class RunParams(BaseModel):
         1, ge=0, le=20, description="Yaw offsets searched each side of 0 (0: no yaw search)."
     )
     yaw_step_deg: float = Field(0.1, gt=0.0, le=10.0, description="Spacing of yaw offsets (deg).")
-    correlation: Literal["occupied", "known"] = Field(
-        "known",
+    correlation: Literal["occupied", "known", "field"] = Field(
+        "field",
         description=(
             "'occupied': number of scan points on occupied cells (paper); 'known': the same, "
             "counting only the points that fall on known cells from the current estimate, "
             "the same points for every particle and offset, so points beyond the edge of the "
-            "map do not reward pulling the scan back onto the part already seen."
+            "map do not reward pulling the scan back onto the part already seen; 'field': "
+            "the known points scored on a likelihood field, exp(-d^2 / (2 field_sigma^2)) "
+            "of the distance d to the nearest occupied cell, interpolated, every xy offset "
+            "at every yaw offset, the best refined below a cell."
         ),
+    )
+    field_sigma: float = Field(
+        0.3, gt=0.0, le=10.0, description="Width (m) of the likelihood field ('field')."
     )
     offset_sigma: float | None = Field(
         0.05,
@@ -147,6 +153,25 @@ class RunParams(BaseModel):
     )
     max_yaw_rate: float = Field(
         6.0, gt=0.0, description="Odometry turning faster than this (rad/s) is a jump."
+    )
+
+    # --- back end: loop closure ------------------------------------------------------
+    loop_closure: bool = Field(
+        False,
+        description=(
+            "After the filter, correct the trajectory with the pose-graph back end "
+            "(slam_core.posegraph: loop closures by scan matching, robust SE(2) "
+            "optimisation) and rebuild the map from it. Tuned for indoor laser logs "
+            "(CARMEN, 0.05 m cells); at most loop_closure_max_nodes nodes."
+        ),
+    )
+    loop_closure_keyframe: float = Field(
+        0.0,
+        ge=0.0,
+        description="Back-end node every this many metres of motion (0: every scan).",
+    )
+    loop_closure_max_nodes: int = Field(
+        3000, ge=2, le=20_000, description="Refuse the back end above this many nodes."
     )
 
     # --- products: frames, video, texture -------------------------------------------

@@ -19,9 +19,12 @@ Per scan ``i`` (odometry pose ``o_i``, the dead-reckoned trajectory at the scan 
    average of estimate minus odometry heading over ``heading_distance`` metres), is
    penalised ``err^2 / (2 sigma^2)``, so the map cannot bend the heading away from the
    gyro faster than the reference follows; optionally moving each particle to its best
-   offset; weights ``w ~ w exp(c / T)``. Standing still therefore neither sharpens the
-   weights on one repeated view nor saturates the map; spacing updates (as GMapping does) also keeps
-   the cell-quantised correlation from random-walking the pose at 100 Hz;
+   offset; weights ``w ~ w exp(c / T)``. With ``correlation='field'`` the points are
+   scored on a likelihood field instead of counted (``slam_core.likelihood``): every xy
+   offset at every yaw offset, bilinear, and the best offset refined below a cell.
+   Standing still therefore neither sharpens the weights on one repeated view nor
+   saturates the map; spacing updates (as GMapping does) also keeps the cell-quantised
+   correlation from random-walking the pose at 100 Hz;
 3. the pose estimate (best particle, or weighted mean) is recorded and the scan is traced
    into the map from it; resampling (stratified or systematic) when N_eff < threshold N.
 
@@ -44,7 +47,7 @@ from typing import Any
 
 import numpy as np
 
-from slam_core import kernels
+from slam_core import kernels, likelihood
 from slam_core.calibration import Extrinsic
 from slam_core.config import RunParams
 from slam_core.errors import GeometryError, ParameterError, SlamError
@@ -156,11 +159,16 @@ class SlamEngine:
         self._translation = np.asarray(inputs.lidar_extrinsic.translation, dtype=np.float64)
         self._sensor_xy = np.ascontiguousarray(self._translation[:2])
         self._yaw_offsets, self._prior = _offset_tables(params)
+        self._yaw_neighbours = likelihood.yaw_neighbours(self._yaw_offsets)
         self._reach = params.max_range + float(np.linalg.norm(self._translation)) + 2.0
         n = params.particles
         self._best_score = np.zeros(n)
         self._best_offset = np.zeros((n, 3), dtype=np.int64)
         self._scratch = kernels.correlation_scratch(n, params.offsets_k)
+        width = 2 * params.offsets_k + 1
+        n_field = n if params.correlation == "field" else 0
+        self._field_scores = np.zeros((n_field, len(self._yaw_offsets), width, width))
+        self._refined = np.zeros((n, 3))
         n_pen = n if params.heading_sigma_deg is not None else 0
         self._yaw_penalty = np.zeros((n_pen, len(self._yaw_offsets)))
         self._support = np.ones(inputs.ranges.shape[1], dtype=np.int32)
@@ -303,7 +311,7 @@ class SlamEngine:
         g = self.grid
         t0 = time.perf_counter()
         support = self._support[: points.shape[0]]
-        if p.correlation == "known":
+        if p.correlation in ("known", "field"):
             ref = self._estimate()
             kernels.support_mask(
                 ref, points, g.resolution, g.shift, g.table, g.ty0, g.tx0, g.pool, support
@@ -316,33 +324,72 @@ class SlamEngine:
             )
             sig = np.deg2rad(p.heading_sigma_deg)
             self._yaw_penalty[:] = (err[:, None] + self._yaw_offsets[None, :]) ** 2 / (2.0 * sig**2)
-        kernels.correlate(
-            self.particles,
-            points,
-            self._yaw_offsets,
-            p.offsets_k,
-            g.resolution,
-            g.shift,
-            g.table,
-            g.ty0,
-            g.tx0,
-            g.pool,
-            self._prior,
-            self._support[: points.shape[0]],
-            self._best_score,
-            self._best_offset,
-            self._scratch,
-            self._yaw_penalty,
-        )
-        t1 = time.perf_counter()
-        if p.move_to_best:
-            self.particles[:, :2] += self._best_offset[:, :2] * g.resolution
-            self.particles[:, 2] += self._yaw_offsets[self._best_offset[:, 2]]
+        if p.correlation == "field":
+            self._correlate_field(points, support)
+            t1 = time.perf_counter()
+            if p.move_to_best:
+                self.particles += self._refined
+        else:
+            kernels.correlate(
+                self.particles,
+                points,
+                self._yaw_offsets,
+                p.offsets_k,
+                g.resolution,
+                g.shift,
+                g.table,
+                g.ty0,
+                g.tx0,
+                g.pool,
+                self._prior,
+                support,
+                self._best_score,
+                self._best_offset,
+                self._scratch,
+                self._yaw_penalty,
+            )
+            t1 = time.perf_counter()
+            if p.move_to_best:
+                self.particles[:, :2] += self._best_offset[:, :2] * g.resolution
+                self.particles[:, 2] += self._yaw_offsets[self._best_offset[:, 2]]
         log_softmax_update(self.log_weights, self._best_score, p.temperature)
         self.neff[i] = effective_sample_size(np.exp(self.log_weights))
         self.counters["updates"] += 1
         self.timings["correlation"] += t1 - t0
         self.timings["weighting"] += time.perf_counter() - t1
+
+    def _correlate_field(self, points: np.ndarray, support: np.ndarray) -> None:
+        """``likelihood.correlate_field`` on the window of the map this scan can reach."""
+        p = self.params
+        g = self.grid
+        reach = float(np.sqrt((points**2).sum(axis=1).max())) if points.shape[0] else 0.0
+        pad = p.offsets_k + 3  # cells: the offsets plus the bilinear neighbour
+        lo = np.floor((self.particles[:, :2].min(axis=0) - reach) / g.resolution) - pad
+        hi = np.ceil((self.particles[:, :2].max(axis=0) + reach) / g.resolution) + pad
+        window = likelihood.field_window(
+            (g.shift, g.table, g.ty0, g.tx0, g.pool),
+            (int(lo[0]), int(lo[1]), int(hi[0]) + 1, int(hi[1]) + 1),
+            g.resolution,
+            p.field_sigma,
+        )
+        likelihood.correlate_field(
+            self.particles,
+            points,
+            support,
+            self._yaw_offsets,
+            self._yaw_neighbours,
+            p.offsets_k,
+            g.resolution,
+            window.field,
+            window.ix0,
+            window.iy0,
+            self._prior,
+            self._yaw_penalty,
+            self._field_scores,
+            self._best_score,
+            self._best_offset,
+            self._refined,
+        )
 
     def _estimate(self) -> np.ndarray:
         """(3,) pose estimate: best particle, or weighted mean (circular mean of yaw)."""
@@ -377,6 +424,10 @@ class SlamEngine:
         self.counters["map_updates"] += 1
 
     # --- results -----------------------------------------------------------------------
+    def processed_ranges(self) -> np.ndarray:
+        """(n, B) ranges of the scans processed so far (after stride)."""
+        return self.inputs.ranges[self._scan_index[: self.scans_done]]
+
     def trajectory(self) -> Trajectory:
         """Poses of the scans processed so far (scan stamps)."""
         n = self.scans_done

@@ -122,6 +122,7 @@ def run_slam(
 ) -> dict[str, Any]:
     """Open the dataset, run SLAM over it (a frame every ``frame_every`` scans), build the
     texture from its stereo pairs, write every artefact; returns the summary."""
+    from slam_core.backend import final_result
     from slam_core.products import finish_run, new_texture_builder, run_with_frames
 
     timings: dict[str, float] = {}
@@ -144,11 +145,12 @@ def run_slam(
         )
     t3 = time.perf_counter()
     timings["engine"] = t3 - t2
-    builder = new_texture_builder(dataset, engine.result()[0], params.texture)
+    result = final_result(engine, params)
+    builder = new_texture_builder(dataset, result[0], params.texture)
     if builder is not None:
         with tqdm(total=builder.total, unit="pair", disable=not progress, desc="texture") as bar:
             builder.run(progress=bar.update)
-    paths = finish_run(out, engine.result(), dataset, params, timings, odometry, frames, builder)
+    paths = finish_run(out, result, dataset, params, timings, odometry, frames, builder)
     summary: dict[str, Any] = json.loads((out / "summary.json").read_text())
     summary["files"] = [str(p) for p in paths]
     summary["timings_s"]["artifacts"] = time.perf_counter() - t3

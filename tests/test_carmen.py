@@ -146,3 +146,29 @@ def test_open_dataset_takes_a_carmen_log_with_its_own_odometry(tmp_path: Path) -
     (tmp_path / "robot").mkdir()
     (tmp_path / "robot" / "aces.log.gz").write_bytes(src.read_bytes())
     assert open_dataset(tmp_path / "robot").lidar_ranges.shape == (440, 180)
+
+
+def test_slam_run_with_loop_closure_on_a_converted_log(tmp_path: Path) -> None:
+    """The whole product path on real scans: a converted ACES log with drifting odometry,
+    ``run_slam`` with the likelihood field and the pose-graph back end, artefacts written;
+    the tolerance is the issue's target, out of reach of the drifting odometry (~16 m) and
+    of the filter alone on this seed (0.48 m, bench/RESULTS.md)."""
+    import json
+
+    from slam_core.config import RunParams
+    from slam_core.pipeline import run_slam
+
+    convert_carmen(CARMEN / "aces-corrected.log.gz", tmp_path / "d", drift=DriftModel(), seed=0)
+    params = RunParams(
+        resolution=0.05, min_range=0.1, max_range=40.0, update_distance=0.0, update_yaw=0.0,
+        yaw_offsets=10, yaw_step_deg=0.3, yaw_sigma_deg=2.0, offset_sigma=0.15,
+        correlation="field", field_sigma=0.2, loop_closure=True, frame_every=0, video=False,
+    )  # fmt: skip
+    summary = run_slam(tmp_path / "d", tmp_path / "out", params, progress=False)
+    err = summary["trajectory_error"]
+    slam = err["slam"]["aligned"]["rmse"]
+    dr = err["dead_reckoning"]["aligned"]["rmse"]
+    assert dr > 10.0 and slam < 0.3 and slam < 0.1 * dr, (slam, dr)
+    loops = json.loads((tmp_path / "out" / "summary.json").read_text())["filter"]["loop_closure"]
+    assert loops["loops"] > 10 and loops["loops_active"] > 10
+    assert (tmp_path / "out" / "occupancy.png").is_file()

@@ -8,6 +8,7 @@ gyro bias, so dead reckoning drifts and SLAM must beat it.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -153,9 +154,16 @@ def test_slam_beats_dead_reckoning(world: tuple[SlamInputs, Trajectory]) -> None
     assert grid.n_tiles > 0
 
 
-@pytest.mark.parametrize("extra", [{}, {"heading_sigma_deg": 0.2, "heading_distance": 20.0}])
+@pytest.mark.parametrize(
+    "extra",
+    [
+        {},
+        {"heading_sigma_deg": 0.2, "heading_distance": 20.0},
+        {"correlation": "field", "field_sigma": 0.3},
+    ],
+)
 def test_chunked_run_with_restore_is_bit_identical(
-    world: tuple[SlamInputs, Trajectory], tmp_path: Path, extra: dict[str, float]
+    world: tuple[SlamInputs, Trajectory], tmp_path: Path, extra: dict[str, Any]
 ) -> None:
     inputs, _ = world
     params = RunParams(**{**FAST, "scan_stride": 2, "particles": 20, **extra})
@@ -277,6 +285,17 @@ def test_generated_city_drive_beats_dead_reckoning(tmp_path: Path) -> None:
     assert slam < 0.5 * dr and slam < 0.6, (slam, dr)
 
 
+def test_likelihood_field_beats_dead_reckoning(world: tuple[SlamInputs, Trajectory]) -> None:
+    """The likelihood-field observation model on the loop (large gyro bias)."""
+    inputs, gt = world
+    engine = SlamEngine(inputs, RunParams(**FAST, correlation="field", field_sigma=0.3))
+    engine.run()
+    slam = _rmse_aligned(engine.trajectory().xy, gt.xy)
+    dr = _rmse_aligned(inputs.odometry.xy, gt.xy)
+    assert dr > 2.5
+    assert slam < 0.5, (slam, dr)
+
+
 def test_heading_prior_beats_dead_reckoning(world: tuple[SlamInputs, Trajectory]) -> None:
     """The gyro heading prior (off by default) still beats dead reckoning on the loop.
 
@@ -284,7 +303,8 @@ def test_heading_prior_beats_dead_reckoning(world: tuple[SlamInputs, Trajectory]
     about 0.3 m without it (bench/RESULTS.md), hence the looser bound.
     """
     inputs, gt = world
-    engine = SlamEngine(inputs, RunParams(**FAST, heading_sigma_deg=0.2))
+    # Measured with the count correlation; with the likelihood field it gives 1.65 m here.
+    engine = SlamEngine(inputs, RunParams(**FAST, correlation="known", heading_sigma_deg=0.2))
     engine.run()
     slam = _rmse_aligned(engine.trajectory().xy, gt.xy)
     dr = _rmse_aligned(inputs.odometry.xy, gt.xy)

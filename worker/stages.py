@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 
 from service.storage import sha256_file
+from slam_core.backend import final_result
 from slam_core.config import RunParams
 from slam_core.engine import SlamEngine, SlamInputs
 from slam_core.frames import render_frame
@@ -159,7 +160,9 @@ def _texture_builder(
     engine: SlamEngine,
 ) -> TextureBuilder | None:
     """The job's texture builder along the final trajectory, at its last checkpoint."""
-    builder = new_texture_builder(dataset, engine.result()[0], params.texture)
+    if not params.texture.enabled or not dataset.images:
+        return None  # no texture: the back end (loop_closure) need not run for it
+    builder = new_texture_builder(dataset, final_result(engine, params)[0], params.texture)
     checkpoint = ctx.storage.texture_checkpoint(job["id"])
     if builder is not None and checkpoint is not None:
         with np.load(checkpoint) as state:
@@ -198,7 +201,7 @@ def render(ctx: WorkerContext, job: dict[str, Any]) -> StepResult:
     try:
         finish_run(
             staging,
-            engine.result(),
+            final_result(engine, params),
             dataset,
             params,
             {"engine": float(job["compute_s"])},
