@@ -162,7 +162,8 @@ class RunParams(BaseModel):
             "After the filter, correct the trajectory with the pose-graph back end "
             "(slam_core.posegraph: loop closures by scan matching, robust SE(2) "
             "optimisation) and rebuild the map from it. Tuned for indoor laser logs "
-            "(CARMEN, 0.05 m cells); at most loop_closure_max_nodes nodes."
+            "(CARMEN, 0.05 m cells); at most loop_closure_max_nodes nodes, so not for a "
+            "long car drive."
         ),
     )
     loop_closure_keyframe: float = Field(
@@ -171,7 +172,11 @@ class RunParams(BaseModel):
         description="Back-end node every this many metres of motion (0: every scan).",
     )
     loop_closure_max_nodes: int = Field(
-        3000, ge=2, le=20_000, description="Refuse the back end above this many nodes."
+        1500,
+        ge=2,
+        le=2000,
+        description="Refuse the back end above this many nodes (its normal equations are "
+        "dense: 1500 nodes take about 0.7 GB).",
     )
 
     # --- products: frames, video, texture -------------------------------------------
