@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from shared_paths import CARMEN
 
 from slam_core import posegraph as pg
-from tests.shared_paths import CARMEN
 
 
 def _square(n_side: int = 10, step: float = 1.0) -> np.ndarray:
