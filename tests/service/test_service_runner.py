@@ -262,3 +262,35 @@ def test_texture_stage_in_chunks_matches_an_uninterrupted_run(
         ), name
     with zipfile.ZipFile(ctx.storage.artifact_path(job["id"], "frames.zip")) as zf:
         assert sorted(zf.namelist()) == sorted(p.name for p in (reference / "frames").iterdir())
+
+
+def test_loop_closure_job_in_chunks_matches_run_slam(ctx: WorkerContext, tmp_path: Path) -> None:
+    """A CARMEN log with ``loop_closure``: the worker runs the filter in chunks, the back end
+    at the end (``backend.final_result``), and its trajectory and map equal ``run_slam``'s."""
+    from shared_paths import CARMEN
+
+    from slam_core.config import RunParams
+    from slam_core.pipeline import run_slam
+
+    log = CARMEN / "aces-corrected.log.gz"
+    params = {
+        "resolution": 0.05, "min_range": 0.1, "max_range": 40.0, "update_distance": 0.0,
+        "update_yaw": 0.0, "yaw_offsets": 10, "yaw_step_deg": 0.3, "yaw_sigma_deg": 2.0,
+        "offset_sigma": 0.15, "field_sigma": 0.2, "loop_closure": True, "max_scans": 250,
+        "particles": 30, "frame_every": 0,
+    }  # fmt: skip
+    data = ctx.storage.dataset_data("ds_carmen")
+    data.mkdir(parents=True)
+    shutil.copy(log, data / log.name)
+    job = ctx.jobs.create(owner="tester", dataset_id="ds_carmen", params=params, chunk_scans=70)
+    final = _run_all(ctx, job["id"])
+    assert final["state"] == "succeeded", final
+    # four slam chunks of 70 scans: steps 1-3 are sent (step 0 is this test's call)
+    assert [s for s, _, _ in _sent(ctx)].count("slam") == 3
+    reference = tmp_path / "reference"
+    summary = run_slam(log, reference, RunParams(**params), progress=False)
+    assert summary["filter"]["loop_closure"]["loops_active"] > 0
+    for name in ("trajectory.tum", "occupancy.npy", "occupancy.png"):
+        assert sha256_file(ctx.storage.artifact_path(job["id"], name)) == sha256_file(
+            reference / name
+        ), name
