@@ -24,11 +24,23 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def generator_fingerprint() -> str:
+    """Short hash of the generator's source: a cached drive is reused only while the code
+    that made it is unchanged (a stale cache once gave figures on outdated drives)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for src in sorted((ROOT / "slam_core" / "synth").glob("*.py")):
+        h.update(src.read_bytes())
+    return h.hexdigest()[:10]
+
+
 def ensure_drive(cache: Path, duration_s: float, seed: int) -> Path:
-    """A generated drive of ``duration_s`` seconds (made once, then reused)."""
+    """A generated drive of ``duration_s`` seconds (made once per generator version, then
+    reused)."""
     from slam_core.synth import generate_drive
 
-    path = cache / f"drive_{int(duration_s)}s_seed{seed}"
+    path = cache / f"drive_{int(duration_s)}s_seed{seed}_{generator_fingerprint()}"
     if not (path / "ground_truth.tum").is_file():
         t0 = time.perf_counter()
         generate_drive(path, duration_s, seed)

@@ -65,7 +65,7 @@ class RunParams(BaseModel):
     )
     yaw_step_deg: float = Field(0.1, gt=0.0, le=10.0, description="Spacing of yaw offsets (deg).")
     correlation: Literal["occupied", "known", "field"] = Field(
-        "field",
+        "known",
         description=(
             "'occupied': number of scan points on occupied cells (paper); 'known': the same, "
             "counting only the points that fall on known cells from the current estimate, "

@@ -303,8 +303,8 @@ def test_heading_prior_beats_dead_reckoning(world: tuple[SlamInputs, Trajectory]
     about 0.3 m without it (bench/RESULTS.md), hence the looser bound.
     """
     inputs, gt = world
-    # Measured with the count correlation; with the likelihood field it gives 1.65 m here.
-    engine = SlamEngine(inputs, RunParams(**FAST, correlation="known", heading_sigma_deg=0.2))
+    # With the likelihood field instead of the count it gives 1.65 m here.
+    engine = SlamEngine(inputs, RunParams(**FAST, heading_sigma_deg=0.2))
     engine.run()
     slam = _rmse_aligned(engine.trajectory().xy, gt.xy)
     dr = _rmse_aligned(inputs.odometry.xy, gt.xy)

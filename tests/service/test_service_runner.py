@@ -276,7 +276,8 @@ def test_loop_closure_job_in_chunks_matches_run_slam(ctx: WorkerContext, tmp_pat
     params = {
         "resolution": 0.05, "min_range": 0.1, "max_range": 40.0, "update_distance": 0.0,
         "update_yaw": 0.0, "yaw_offsets": 10, "yaw_step_deg": 0.3, "yaw_sigma_deg": 2.0,
-        "offset_sigma": 0.15, "field_sigma": 0.2, "loop_closure": True, "max_scans": 250,
+        "offset_sigma": 0.15, "correlation": "field", "field_sigma": 0.2, "loop_closure": True,
+        "max_scans": 250,
         "particles": 30, "frame_every": 0,
     }  # fmt: skip
     data = ctx.storage.dataset_data("ds_carmen")
