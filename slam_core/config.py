@@ -204,6 +204,28 @@ class RunParams(BaseModel):
             raise ValueError(f"resolution must be at least 0.02 m, got {self.resolution}")
         return self
 
+    def processed_scans(self, scans: int) -> int:
+        """How many of a dataset's ``scans`` a run processes (``scan_stride``, ``max_scans``)."""
+        n = -(-scans // self.scan_stride)
+        return n if self.max_scans is None else min(n, self.max_scans)
+
+    def loop_closure_refusal(self, scans: int) -> str | None:
+        """Why ``loop_closure`` cannot run on a dataset of ``scans`` scans, or None.
+
+        Known before the run only without keyframes (every processed scan is a node); the
+        engine and ``POST /v1/jobs`` refuse up front with this message.
+        """
+        n = self.processed_scans(scans)
+        if not self.loop_closure or self.loop_closure_keyframe > 0:
+            return None
+        if n <= self.loop_closure_max_nodes:
+            return None
+        return (
+            f"loop_closure: {n} scans would be {n} back-end nodes, more than "
+            f"loop_closure_max_nodes ({self.loop_closure_max_nodes}); set "
+            "loop_closure_keyframe (m), a larger scan_stride or max_scans"
+        )
+
     @property
     def tile_shift(self) -> int:
         """log2 of ``tile_size``."""

@@ -153,17 +153,9 @@ class SlamEngine:
         if params.max_scans is not None:
             idx = idx[: params.max_scans]
         self._scan_index = idx
-        if (
-            params.loop_closure
-            and params.loop_closure_keyframe == 0
-            and len(idx) > params.loop_closure_max_nodes
-        ):
-            # Refused now, not after the whole run: the back end makes every scan a node.
-            raise ParameterError(
-                f"loop_closure: {len(idx)} scans would be {len(idx)} back-end nodes, more "
-                f"than loop_closure_max_nodes ({params.loop_closure_max_nodes}); set "
-                "loop_closure_keyframe (m), a larger scan_stride or max_scans"
-            )
+        refusal = params.loop_closure_refusal(inputs.scan_t.shape[0])
+        if refusal is not None:  # refused now, not after the whole run
+            raise ParameterError(refusal)
         self._scan_t = inputs.scan_t[idx]
         self._odo = inputs.odometry.interpolate(self._scan_t)
         self._directions = inputs.beam_directions()

@@ -74,23 +74,9 @@ def create_job(
             status.HTTP_422_UNPROCESSABLE_CONTENT,
             f"chunk_scans: must be at most {settings.max_chunk_scans}, got {chunk_scans}",
         )
-    params = body.params
-    scans = int(dataset.get("facts", {}).get("scans", 0))
-    processed = -(-scans // params.scan_stride)
-    if params.max_scans is not None:
-        processed = min(processed, params.max_scans)
-    if (
-        params.loop_closure
-        and params.loop_closure_keyframe == 0
-        and processed > params.loop_closure_max_nodes
-    ):
-        # The worker would refuse it too, but only after queueing: say it now.
-        raise HTTPException(
-            status.HTTP_422_UNPROCESSABLE_CONTENT,
-            f"params.loop_closure: {processed} scans would be {processed} back-end nodes, "
-            f"more than loop_closure_max_nodes ({params.loop_closure_max_nodes}); set "
-            "loop_closure_keyframe (m), a larger scan_stride or max_scans",
-        )
+    refusal = body.params.loop_closure_refusal(int(dataset.get("facts", {}).get("scans", 0)))
+    if refusal is not None:  # the worker would refuse it too, but only after queueing
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"params.{refusal}")
     job = jobs.create(
         owner=owner,
         dataset_id=body.dataset_id,
