@@ -4,13 +4,23 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-# System packages the tests start themselves (a real Redis server).
+# System packages the tests start themselves (a real Redis server, a real browser for the
+# web page tests).
 if ! command -v redis-server >/dev/null; then
     if [ "$(id -u)" = 0 ]; then
         echo "== installing redis-server"
         (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq redis-server) >/dev/null
     else
         echo "redis-server is missing: sudo apt-get install -y redis-server" >&2
+        exit 1
+    fi
+fi
+if ! command -v chromium >/dev/null; then
+    if [ "$(id -u)" = 0 ]; then
+        echo "== installing chromium"
+        (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium) >/dev/null
+    else
+        echo "chromium is missing: sudo apt-get install -y chromium" >&2
         exit 1
     fi
 fi

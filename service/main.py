@@ -12,7 +12,7 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 
 from service.jobs_store import redis_client
 from service.queue import TaskQueue
-from service.routes import datasets, health, jobs
+from service.routes import dataset_files, datasets, health, job_events, jobs, ui
 from service.settings import Settings, get_settings
 from service.storage import Storage, StorageError
 
@@ -93,4 +93,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(health.router)
     app.include_router(datasets.router)
     app.include_router(jobs.router)
+    # The web page (/ui) and the endpoints only it needs so far.
+    app.include_router(job_events.router)
+    app.include_router(dataset_files.router)
+    app.include_router(ui.router)
     return app

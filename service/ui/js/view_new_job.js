@@ -1,0 +1,102 @@
+// Starting a job: choose the dataset, set parameters in the form generated from the API's
+// schema, see the effective parameters and the request body, submit.
+
+import { datasetPath, getJson, jobPath, sendJson } from './api.js';
+import { h, notice, replace } from './dom.js';
+import { applyValues, buildParamForm, loadJobSchema } from './paramform.js';
+import { factsTable } from './view_datasets.js';
+
+export function newJobView(root, datasetId, fromJob) {
+  const select = h('select', { id: 'job-dataset', required: true });
+  const facts = h('div', { id: 'job-dataset-facts' });
+  const formBox = h('div', { id: 'param-form' });
+  const effective = h('pre', { id: 'effective-params', class: 'code' });
+  const body = h('pre', { id: 'request-body', class: 'code' });
+  const status = h('div', { id: 'job-status' });
+  const submit = h('button', { type: 'submit', id: 'job-submit' }, 'Start the job');
+  const form = h(
+    'form',
+    { class: 'panel', id: 'job-form', novalidate: true },
+    h('h1', {}, 'New job'),
+    h('label', { for: 'job-dataset' }, 'Dataset'),
+    select,
+    facts,
+    h('h2', {}, 'Parameters'),
+    h('p', { class: 'muted' }, 'Defaults, bounds and descriptions come from the API (RunParams). Only what you change is sent.'),
+    formBox,
+    h('div', { class: 'columns' },
+      h('div', {}, h('h3', {}, 'Effective parameters'), effective),
+      h('div', {}, h('h3', {}, 'Request body (POST /v1/jobs)'), body),
+    ),
+    submit,
+    status,
+  );
+  root.append(form);
+  let paramForm = null;
+  const datasets = new Map();
+
+  function update() {
+    if (!paramForm) return null;
+    const { params, effective: all, top, errors } = paramForm.read();
+    const request = { dataset_id: select.value, params, ...top };
+    effective.textContent = JSON.stringify(all, null, 2);
+    body.textContent = JSON.stringify(request, null, 2);
+    submit.disabled = errors.length > 0 || !select.value;
+    return { request, errors };
+  }
+
+  function showFacts() {
+    const dataset = datasets.get(select.value);
+    replace(facts, dataset ? factsTable(dataset) : null);
+    update();
+  }
+
+  (async () => {
+    try {
+      const [page, schema, source] = await Promise.all([
+        getJson('/v1/datasets?limit=1000'),
+        loadJobSchema(),
+        fromJob ? getJson(jobPath(fromJob)) : Promise.resolve(null),
+      ]);
+      for (const d of page.data) datasets.set(d.id, d);
+      if (datasetId && !datasets.has(datasetId)) {
+        // Not this key's (or deleted): say so, and show nothing of it.
+        await getJson(datasetPath(datasetId));
+      }
+      replace(select, page.data.map((d) => h('option', { value: d.id }, `${d.name} (${d.id}, ${d.facts.scans} scans)`)));
+      if (!page.data.length) replace(status, notice('info', 'Upload a dataset first (Datasets and upload).'));
+      if (datasetId) select.value = datasetId;
+      else if (source) select.value = source.dataset_id;
+      paramForm = buildParamForm(formBox, schema);
+      if (source) applyValues(paramForm, source.params);
+      showFacts();
+    } catch (exc) {
+      // Nothing of the form, only the API's refusal (e.g. another key's dataset).
+      replace(form, h('h1', {}, 'New job'), status);
+      replace(status, notice('error', exc.message));
+    }
+  })();
+
+  form.addEventListener('input', update);
+  form.addEventListener('change', update);
+  select.addEventListener('change', showFacts);
+  form.addEventListener('submit', async (event) => {
+    event.preventDefault();
+    const state = update();
+    if (!state) return;
+    if (state.errors.length) {
+      replace(status, notice('error', `Fix these first: ${state.errors.join('; ')}`));
+      return;
+    }
+    submit.disabled = true;
+    replace(status, notice('info', 'Submitting…'));
+    try {
+      const job = await sendJson('/v1/jobs', 'POST', state.request);
+      window.location.hash = `#/jobs/${encodeURIComponent(job.id)}`;
+    } catch (exc) {
+      replace(status, notice('error', `The service refused the job: ${exc.message}`));
+      submit.disabled = false;
+    }
+  });
+  return () => {};
+}
