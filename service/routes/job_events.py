@@ -26,7 +26,7 @@ from service.jobs_store import TERMINAL_STATES
 from service.models import ID_PATTERN, JobPublic, Message
 
 POLL_INTERVAL_S = 0.5
-STREAM_MAX_S = 300.0
+STREAM_MAX_S = 60.0
 RETRY_MS = 2000
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])

@@ -113,6 +113,7 @@ def test_upload_run_watch_and_inspect(
     assert any(0 < v < 100 for v in seen), f"no intermediate progress shown: {seen}"
     assert seen == sorted(seen), f"progress went backwards: {seen}"
     assert preview_seen, "the live preview never appeared while the job ran"
+    assert [u for u in watch.urls if u.endswith("/events")], "the page did not use the events"
 
     # The map viewer: occupancy cells, the SLAM path, toggles, scale bar, cursor in metres.
     page.wait_for_selector("#result-map[data-ready='yes']", timeout=60_000)
@@ -192,6 +193,8 @@ def test_cancel_and_delete_a_second_job(
     context = browser.new_context(viewport={"width": 1280, "height": 900})
     page = context.new_page()
     watch = PageWatch.attach(page)
+    # An API without the events endpoint: the page follows the job by polling instead.
+    page.route("**/v1/jobs/*/events", lambda route: route.fulfill(status=404, body="{}"))
     login(page, api_url, ALICE, f"#/new/{alice_dataset['id']}")
     page.wait_for_selector("#param-form [data-row='particles']")
     # Slow chunks (many particles, few scans each), so it is running when canceled.
@@ -211,6 +214,8 @@ def test_cancel_and_delete_a_second_job(
     job_id = page.url.rsplit("/", 1)[-1]
     with _api(api_url, ALICE) as api:
         assert api.get(f"/v1/jobs/{job_id}").json()["state"] == "canceled"
+    polls = [u for u in watch.urls if u.endswith(f"/v1/jobs/{job_id}")]
+    assert len(polls) >= 2, "the page did not poll the job after the events endpoint was missing"
     page.click("#job-delete")
     page.click("#job-delete")  # the second click confirms
     page.wait_for_selector("#jobs-table")

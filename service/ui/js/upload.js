@@ -14,6 +14,8 @@ const HASH_LIMIT = 256 << 20; // hash in the browser only what fits comfortably 
 const uploadsPath = '/v1/datasets/uploads';
 const resumeItem = (file) => `slam.upload:${file.name}:${file.size}:${file.lastModified}`;
 
+const retryable = (exc) => !exc.status || exc.status === 409 || exc.status === 429 || exc.status >= 500;
+
 async function sha256Hex(file) {
   if (!globalThis.crypto?.subtle || file.size > HASH_LIMIT) return null;
   const digest = await crypto.subtle.digest('SHA-256', await file.arrayBuffer());
@@ -85,9 +87,9 @@ export async function uploadDataset(file, name, onProgress) {
       offset = answer.offset;
       failures = 0;
     } catch (exc) {
-      // A refusal (bad size, wrong key) is final; a lost connection or a conflicting
-      // offset (409) is resumed from what the server has.
-      if (exc.status && exc.status !== 409 && exc.status < 500) throw exc;
+      // A refusal (bad size, wrong key) is final; a lost connection, a conflicting offset
+      // (409) or a busy server (429, 5xx) is resumed from what the server has.
+      if (!retryable(exc)) throw exc;
       failures += 1;
       if (failures > MAX_RETRIES) {
         throw new ApiError(exc.status, `upload stopped after ${MAX_RETRIES} retries: ${exc.message}`);
@@ -97,15 +99,22 @@ export async function uploadDataset(file, name, onProgress) {
       askOffset = true;
     }
   }
-  onProgress(file.size, file.size, 'received; the server is checking and unpacking it');
-  try {
-    const dataset = await sendJson(`${uploadsPath}/${encodeURIComponent(upload.id)}/commit`, 'POST');
-    sessionStorage.removeItem(resumeItem(file));
-    return dataset;
-  } catch (exc) {
-    // Refused (e.g. 422, invalid dataset): the server dropped the upload. A lost answer
-    // keeps the id: committing again is idempotent.
-    if (exc.status >= 400 && exc.status < 500) sessionStorage.removeItem(resumeItem(file));
-    throw exc;
+  // Committing again is idempotent (the same dataset), so a lost answer or a busy server
+  // is retried; a refusal (e.g. 422, an invalid dataset) ends the upload on both sides.
+  for (let attempt = 1; ; attempt += 1) {
+    onProgress(file.size, file.size, 'received; the server is checking and unpacking it');
+    try {
+      const path = `${uploadsPath}/${encodeURIComponent(upload.id)}/commit`;
+      const dataset = await sendJson(path, 'POST');
+      sessionStorage.removeItem(resumeItem(file));
+      return dataset;
+    } catch (exc) {
+      if (!retryable(exc) || exc.status === 409 || attempt > MAX_RETRIES) {
+        if (exc.status >= 400 && exc.status < 500) sessionStorage.removeItem(resumeItem(file));
+        throw exc;
+      }
+      onProgress(file.size, file.size, `${exc.message}; trying again (${attempt})`);
+      await sleep(Math.min(30_000, 1000 * 2 ** attempt));
+    }
   }
 }

@@ -101,11 +101,12 @@ export function jobView(root, jobId) {
     if (logEnabled === false || (!force && Date.now() - lastLog < 3000)) return;
     lastLog = Date.now();
     try {
-      const body = await getJson(`${jobPath(jobId)}/log`);
+      const body = await getJson(`${jobPath(jobId)}/log?limit=1000`);
       const entries = Array.isArray(body) ? body : body?.data || body?.entries || body?.lines || [];
+      const more = Number(body?.count) > entries.length ? `\n… the first ${entries.length} of ${body.count}` : '';
       logEnabled = true;
       logPanel.hidden = false;
-      logText.textContent = entries.length ? entries.map(logLine).join('\n') : '(empty)';
+      logText.textContent = entries.length ? entries.map(logLine).join('\n') + more : '(empty)';
     } catch (exc) {
       // No log endpoint in this API version: the panel stays hidden.
       if (exc instanceof ApiError && exc.status === 404) logEnabled = false;
