@@ -15,6 +15,7 @@ import re
 import shutil
 import tarfile
 import time
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -179,6 +180,20 @@ def test_upload_run_watch_and_inspect(
     saved = Path(download_info.value.path())
     assert hashlib.sha256(saved.read_bytes()).hexdigest() == artifacts["trajectory.tum"]["sha256"]
     shot(page, "05-results-after-toggles")
+
+    # Optional endpoints (issue 15) are used where the API has them, hidden where not.
+    with _api(api_url, ALICE) as api:
+        has_log = api.get(f"/v1/jobs/{job_id}/log").status_code == 200
+        has_zip = api.head(f"/v1/jobs/{job_id}/artifacts.zip").status_code != 404
+    assert page.is_visible("#job-log") == has_log
+    if has_log:
+        assert "stage" in (page.text_content("#job-log-text") or "")
+    assert (page.locator("#download-all").count() == 1) == has_zip
+    if has_zip:
+        with page.expect_download() as zip_info:
+            page.click("#download-all")
+        with zipfile.ZipFile(zip_info.value.path()) as bundle:
+            assert set(bundle.namelist()) >= set(artifacts)
 
     # The key stayed in this tab's session storage only.
     assert page.evaluate("() => sessionStorage.getItem('slam.apiKey')") == ALICE
