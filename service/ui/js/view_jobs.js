@@ -19,12 +19,12 @@ export function stateBadge(state) {
   return h('span', { class: `badge state-${state}`, 'data-state': state }, state);
 }
 
-function row(job) {
+function row(job, names) {
   return h(
     'tr',
     { 'data-job': job.id },
     h('td', {}, h('a', { href: `#/jobs/${encodeURIComponent(job.id)}` }, job.id)),
-    h('td', {}, job.dataset_id),
+    h('td', { title: job.dataset_id }, names.get(job.dataset_id) || job.dataset_id),
     h('td', {}, stateBadge(job.state)),
     h('td', {}, job.stage || '–'),
     h('td', {}, progressBar(job)),
@@ -50,10 +50,16 @@ export function jobsView(root) {
       ),
     ),
   );
+  const names = new Map(); // dataset id -> name, fetched again when a job names a new one
   return pollWithBackoff(async (signal) => {
     try {
       const list = await getJson('/v1/jobs?limit=200', { signal });
-      replace(body, list.data.map(row));
+      if (list.data.some((job) => !names.has(job.dataset_id))) {
+        const datasets = await getJson('/v1/datasets?limit=1000', { signal });
+        for (const d of datasets.data) names.set(d.id, d.name);
+        for (const job of list.data) if (!names.has(job.dataset_id)) names.set(job.dataset_id, job.dataset_id);
+      }
+      replace(body, list.data.map((job) => row(job, names)));
       replace(
         status,
         list.data.length
