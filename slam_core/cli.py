@@ -114,9 +114,15 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 
 def cmd_info(args: argparse.Namespace) -> int:
+    from slam_core.config import RunParams
     from slam_core.io.dataset import dataset_facts, open_dataset
+    from slam_core.pipeline import prepare_inputs
+    from slam_core.profiles import resolve
 
-    facts = dataset_facts(open_dataset(args.dataset))
+    dataset = open_dataset(args.dataset)
+    facts = dataset_facts(dataset)
+    _, choice = resolve(RunParams(), prepare_inputs(dataset, RunParams()))
+    facts["profile"] = choice.to_json()
     _print_json(facts)
     return 0
 

@@ -28,6 +28,17 @@ class RunParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
 
+    # --- profile: the settings chosen from the data (slam_core.profiles) -----------------
+    profile: Literal["auto", "car", "indoor"] = Field(
+        "auto",
+        description=(
+            "Settings for the kind of log: 'car' (these defaults) or 'indoor' (a laser log "
+            "at walking speed: 5 cm cells, every scan, wide yaw search, likelihood field, "
+            "loop closure); 'auto' picks from the log's speed and beam geometry. Options "
+            "given explicitly always win over the profile."
+        ),
+    )
+
     # --- filter size, input selection, reproducibility ---------------------------------
     particles: int = Field(100, ge=1, le=100_000, description="Number of particles (paper: 50).")
     scan_stride: int = Field(1, ge=1, le=10_000, description="Use every n-th lidar scan.")

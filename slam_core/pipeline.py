@@ -23,6 +23,7 @@ from slam_core.grid import TiledGrid
 from slam_core.io.dataset import Dataset, dataset_facts, open_dataset
 from slam_core.metrics import trajectory_error
 from slam_core.motion import odometry_of
+from slam_core.profiles import resolve as resolve_profile
 from slam_core.trajectory import Trajectory
 
 EngineResult = tuple[Trajectory, TiledGrid, dict[str, Any]]
@@ -75,7 +76,8 @@ def summarise(
             "end_to_end": len(traj) / total_s if total_s > 0 else None,
         },
         "peak_memory_mb": peak_memory_mb(),
-        "filter": {k: v for k, v in stats.items() if k != "timings_s"},
+        "profile": stats.get("profile"),
+        "filter": {k: v for k, v in stats.items() if k not in ("timings_s", "profile")},
         "bad_input": {
             "empty_scans": stats["empty_scans"],
             "stationary_scans": stats["stationary_scans"],
@@ -132,6 +134,7 @@ def run_slam(
     timings["load"] = t1 - t0
     odometry = odometry_of(dataset)
     inputs = prepare_inputs(dataset, params, odometry)
+    params, choice = resolve_profile(params, inputs)
     engine = SlamEngine(inputs, params)
     t2 = time.perf_counter()
     timings["prepare"] = t2 - t1
@@ -146,6 +149,7 @@ def run_slam(
     t3 = time.perf_counter()
     timings["engine"] = t3 - t2
     result = final_result(engine, params)
+    result[2]["profile"] = choice.to_json()
     builder = new_texture_builder(dataset, result[0], params.texture)
     if builder is not None:
         with tqdm(total=builder.total, unit="pair", disable=not progress, desc="texture") as bar:

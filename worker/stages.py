@@ -31,6 +31,7 @@ from slam_core.frames import render_frame
 from slam_core.io.dataset import Dataset, open_dataset
 from slam_core.pipeline import prepare_inputs
 from slam_core.products import finish_run, new_texture_builder, run_with_frames
+from slam_core.profiles import resolve as resolve_profile
 from slam_core.texture_stage import TextureBuilder
 from worker.runner import StepResult, WorkerContext, chunks_for
 
@@ -67,8 +68,9 @@ def _inputs(ctx: WorkerContext, dataset_id: str, params: RunParams) -> tuple[Dat
 
 
 def _engine(ctx: WorkerContext, job: dict[str, Any]) -> tuple[Dataset, RunParams, SlamEngine]:
-    params = RunParams.model_validate(job["params"])
-    dataset, inputs = _inputs(ctx, job["dataset_id"], params)
+    given = RunParams.model_validate(job["params"])
+    dataset, inputs = _inputs(ctx, job["dataset_id"], given)
+    params, _ = resolve_profile(given, inputs)  # the same every step: a function of the data
     checkpoint = ctx.storage.latest_checkpoint(job["id"])
     if checkpoint is None:
         return dataset, params, SlamEngine(inputs, params)
@@ -198,10 +200,14 @@ def render(ctx: WorkerContext, job: dict[str, Any]) -> StepResult:
     frames = ctx.storage.frames_dir(job["id"])
     staging = ctx.storage.temp_path(f"artifacts-{job['id']}")
     staging.mkdir(parents=True)
+    result = final_result(engine, params)
+    result[2]["profile"] = resolve_profile(RunParams.model_validate(job["params"]), engine.inputs)[
+        1
+    ].to_json()
     try:
         finish_run(
             staging,
-            final_result(engine, params),
+            result,
             dataset,
             params,
             {"engine": float(job["compute_s"])},

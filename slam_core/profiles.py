@@ -1,0 +1,158 @@
+"""Run profiles chosen from the data: a car drive or an indoor laser log.
+
+``slam run LOG --out R`` with no options must do the right thing on both kinds of log, and
+the two want different settings: a car's tilted 100 m lidar at 10-15 m/s wants 0.2 m cells,
+updates spaced by distance and a narrow yaw search; a robot's level laser at walking speed
+wants 5 cm cells, every scan, a wide yaw search, the likelihood field and loop closure
+(bench/RESULTS.md has the measurements behind each). :func:`resolve` picks the profile from
+facts of the log itself (speed, scan rate, beam geometry, ranges), applies its values to
+every field the user did not set, and records the choice with its reasons, so the summary
+can say what was run and why. Explicit options always win.
+
+``RunParams``' own defaults are the car profile, so a run with ``profile='car'`` is a run
+with the defaults.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from slam_core.config import RunParams
+from slam_core.engine import SlamInputs
+
+# What differs from RunParams' defaults (the car profile) for an indoor laser log: the
+# settings bench/bench_carmen.py measured on the Intel and ACES logs.
+INDOOR: dict[str, Any] = {
+    "resolution": 0.05,
+    "min_range": 0.1,
+    "max_range": 40.0,
+    "update_distance": 0.0,
+    "update_yaw": 0.0,
+    "yaw_offsets": 10,
+    "yaw_step_deg": 0.3,
+    "yaw_sigma_deg": 2.0,
+    "offset_sigma": 0.15,
+    "correlation": "field",
+    "field_sigma": 0.2,
+    "loop_closure": True,
+}
+PROFILES: dict[str, dict[str, Any]] = {"car": {}, "indoor": INDOOR}
+
+# A vehicle whose 90th-percentile moving speed is below this is a walking-speed robot.
+INDOOR_MAX_SPEED_MPS = 3.0
+# Beams within this angle of the horizontal plane count as a level (2D) scanner.
+LEVEL_MAX_ELEVATION_DEG = 3.0
+SECOND_NS = 1_000_000_000
+
+
+@dataclass(frozen=True)
+class LogFacts:
+    """What the profile is chosen from, all measured on the log's own data."""
+
+    scan_rate_hz: float
+    beams: int
+    max_beam_elevation_deg: float
+    range_p99_m: float
+    speed_p90_mps: float
+    travel_per_scan_m: float
+
+
+@dataclass(frozen=True)
+class ProfileChoice:
+    name: str
+    reasons: tuple[str, ...]
+    facts: LogFacts
+    # fields the profile set (not given by the user), with their values
+    applied: dict[str, Any]
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "reasons": list(self.reasons),
+            "facts": {
+                k: round(v, 4) if isinstance(v, float) else v for k, v in asdict(self.facts).items()
+            },
+            "applied": dict(self.applied),
+        }
+
+
+def log_facts(inputs: SlamInputs) -> LogFacts:
+    """Scan rate, beam geometry, range and speed of the engine's inputs.
+
+    Speed comes from the odometry (encoders + gyro, or the log's odometry), over the
+    samples where the vehicle moves, so a long stop does not make a car look slow.
+    """
+    t = inputs.scan_t
+    dt = np.diff(t).astype(np.float64) * 1e-9
+    rate = float(1.0 / np.median(dt)) if dt.size else 0.0
+    z = inputs.beam_directions()[:, 2]
+    elevation = float(np.rad2deg(np.arcsin(np.clip(np.abs(z), 0.0, 1.0))).max()) if z.size else 0.0
+    rows = inputs.ranges[:: max(1, inputs.ranges.shape[0] // 2000)]
+    valid = rows[rows > 0]
+    range_p99 = float(np.percentile(valid, 99)) if valid.size else 0.0
+    odo = inputs.odometry
+    # speed over whole seconds: odometry stamps can be jittered or repeated (CARMEN), and a
+    # per-sample speed over a microsecond step is meaningless
+    if len(odo) > 1 and odo.t_ns[-1] - odo.t_ns[0] >= 2 * SECOND_NS:
+        grid = np.arange(odo.t_ns[0], odo.t_ns[-1], SECOND_NS, dtype=np.int64)
+        xy = odo.interpolate(grid)[:, :2]
+        speed = np.hypot(*np.diff(xy, axis=0).T)
+    else:
+        speed = np.zeros(0)
+    moving = speed[speed > 0.05]
+    speed_p90 = float(np.percentile(moving, 90)) if moving.size else 0.0
+    at_scans = odo.interpolate(t)[:, :2] if t.shape[0] > 1 else np.zeros((0, 2))
+    travel = float(np.hypot(*np.diff(at_scans, axis=0).T).sum()) / max(1, t.shape[0] - 1)
+    return LogFacts(
+        scan_rate_hz=rate,
+        beams=int(inputs.ranges.shape[1]),
+        max_beam_elevation_deg=elevation,
+        range_p99_m=range_p99,
+        speed_p90_mps=speed_p90,
+        travel_per_scan_m=travel,
+    )
+
+
+def choose_profile(facts: LogFacts) -> tuple[str, tuple[str, ...]]:
+    """'indoor' for a walking-speed vehicle, else 'car'; with the reasons, in words."""
+    level = facts.max_beam_elevation_deg <= LEVEL_MAX_ELEVATION_DEG
+    geometry = (
+        f"beams within {facts.max_beam_elevation_deg:.1f} deg of level"
+        if level
+        else f"beams tilted up to {facts.max_beam_elevation_deg:.1f} deg"
+    )
+    speed = f"90th-percentile speed {facts.speed_p90_mps:.2f} m/s"
+    rate = f"{facts.scan_rate_hz:.1f} Hz scans, {facts.travel_per_scan_m:.3f} m per scan"
+    if facts.speed_p90_mps < INDOOR_MAX_SPEED_MPS:
+        why = f"{speed} < {INDOOR_MAX_SPEED_MPS} m/s (walking speed)"
+        return "indoor", (why, geometry, rate)
+    return "car", (f"{speed} >= {INDOOR_MAX_SPEED_MPS} m/s (road speed)", geometry, rate)
+
+
+def apply_profile(params: RunParams, name: str) -> tuple[RunParams, dict[str, Any]]:
+    """``params`` with profile ``name``'s values on every field the user did not set.
+
+    The result names the profile and has every field set, so resolving it again changes
+    nothing (a resumed job re-derives the same parameters).
+    """
+    given = params.model_fields_set
+    applied = {k: v for k, v in PROFILES[name].items() if k not in given}
+    values = {**params.model_dump(), **applied, "profile": name}
+    return RunParams.model_validate(values), applied
+
+
+def resolve(params: RunParams, inputs: SlamInputs) -> tuple[RunParams, ProfileChoice]:
+    """The effective parameters of a run over ``inputs`` and the profile choice.
+
+    ``params.profile`` 'auto' chooses from the data; 'car' or 'indoor' forces one.
+    """
+    facts = log_facts(inputs)
+    if params.profile == "auto":
+        name, reasons = choose_profile(facts)
+    else:
+        name, reasons = params.profile, ("set by the user",)
+    effective, applied = apply_profile(params, name)
+    return effective, ProfileChoice(name, reasons, facts, applied)
