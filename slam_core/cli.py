@@ -103,8 +103,9 @@ def model_from_args(model: type[Any], args: argparse.Namespace) -> Any:
 # ---------------------------------------------------------------- commands
 def cmd_synth(args: argparse.Namespace) -> int:
     from slam_core.synth import SynthConfig, generate_drive
+    from slam_core.synth.options import config_from_arguments
 
-    config = SynthConfig(stereo_images=True) if args.stereo else None
+    config = config_from_arguments(args, SynthConfig(stereo_images=args.stereo))
     report = generate_drive(
         Path(args.out), args.duration, args.seed, config=config, progress=not args.quiet
     )
@@ -199,6 +200,8 @@ def _drift_defaults() -> dict[str, float]:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from slam_core.synth.options import add_drive_arguments
+
     parser = argparse.ArgumentParser(prog="slam", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -213,6 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="render stereo image pairs (about 1 per second) and the true ground colour "
         "(default: on; --no-stereo for lidar, encoders and gyro only)",
     )
+    add_drive_arguments(p)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_synth)
 

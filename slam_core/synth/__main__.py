@@ -1,4 +1,5 @@
-"""``python -m slam_core.synth OUT --duration 600 --seed 1``: write a synthetic drive."""
+"""``python -m slam_core.synth OUT --duration 600 --seed 1 [--world grid --lidar-hz 20 ...]``:
+write a synthetic drive."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ from pathlib import Path
 
 from slam_core.errors import SlamError
 from slam_core.synth import SynthConfig, generate_drive
+from slam_core.synth.options import add_drive_arguments, config_from_arguments
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -22,6 +24,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--level-lidar", type=int, metavar="BEAMS", help="a level lidar with BEAMS beams"
     )
+    add_drive_arguments(parser)
     parser.add_argument("--quiet", action="store_true", help="no progress output")
     args = parser.parse_args(argv)
     config = SynthConfig()
@@ -30,6 +33,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.level_lidar:
         config = config.with_level_lidar(n_beams=args.level_lidar)
     try:
+        config = config_from_arguments(args, config)
         report = generate_drive(args.out, args.duration, args.seed, config, progress=not args.quiet)
     except SlamError as exc:
         print(f"error: {exc}", file=sys.stderr)

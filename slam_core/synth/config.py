@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal, get_args
 
 import numpy as np
 
@@ -41,6 +41,15 @@ KAIST_STEREO_ROTATION: Mat3 = (
 KAIST_STEREO_TRANSLATION: Vec3 = (1.64239, 0.247401, 1.58411)
 KAIST_STEREO_RPY: Vec3 = (-90.878, 0.0132, -90.3899)
 IDENTITY: Mat3 = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+
+# World styles (slam_core.synth.worlds): 'city' is the original generator's world.
+World = Literal["city", "grid", "suburb", "mixed", "lookalike"]
+WORLDS: tuple[str, ...] = get_args(World)
+SPEED_LIMIT_MPS = 30.0  # top speed the generator accepts (the route is a city's streets)
+# Ratios of the smallest to the largest drawn error that the defaults use, kept when
+# only the largest is given (with_wheel_error, with_gyro_bias_deg_h).
+WHEEL_ERROR_MIN_RATIO = 0.4
+GYRO_BIAS_MIN_RATIO = 0.5
 
 
 def kaist_cameras() -> tuple[CameraModel, CameraModel]:
@@ -144,6 +153,9 @@ class SynthConfig:
     fog_hz: float = 1000.0
     stamp_jitter: float = 0.02
 
+    # --- world style (see slam_core.synth.worlds); the block, lot, building and clutter
+    # fields below are the 'city' world's, the other styles carry their own
+    world: World = "city"
     # --- city: a grid of blocks between street centre lines, built up by box buildings
     blocks_x: int = 5
     blocks_y: int = 4
@@ -232,7 +244,9 @@ class SynthConfig:
                 raise ParameterError(f"SynthConfig: {message}")
 
         for name in ("lidar_hz", "encoder_hz", "fog_hz", "stereo_hz"):
-            need(getattr(self, name) > 0, f"{name} must be positive")
+            need(bool(np.isfinite(getattr(self, name))) and getattr(self, name) > 0,
+                 f"{name} must be a positive number of Hz, got {getattr(self, name)}")  # fmt: skip
+        need(self.lidar_hz <= 1000.0, f"lidar_hz must be <= 1000, got {self.lidar_hz}")
         need(0 <= self.stamp_jitter < 0.5, "stamp_jitter must be in [0, 0.5)")
         need(self.blocks_x >= 1 and self.blocks_y >= 1, "need at least one block each way")
         need(
@@ -255,7 +269,16 @@ class SynthConfig:
         need(0 <= self.empty_lot_prob < 1, "empty_lot_prob must be in [0, 1)")
         need(0 <= self.lane_offset_m < self.street_width_min_m / 2 - 2.0, "lane_offset_m too big")
         need(self.corner_radius_m > self.lane_offset_m + 1.0, "corner radius too small")
-        need(0 < self.speed_min_mps <= self.speed_max_mps, "speeds must be positive and ordered")
+        need(self.world in WORLDS, f"world must be one of {', '.join(WORLDS)}, got {self.world!r}")
+        need(
+            0 < self.speed_min_mps <= self.speed_max_mps,
+            f"speeds must be positive and ordered (speed_min_mps {self.speed_min_mps} > "
+            f"speed_max_mps {self.speed_max_mps}?)",
+        )
+        need(
+            self.speed_max_mps <= SPEED_LIMIT_MPS,
+            f"speed_max_mps must be <= {SPEED_LIMIT_MPS:g} m/s, got {self.speed_max_mps}",
+        )
         for name in ("lateral_accel_mps2", "accel_mps2", "decel_mps2"):
             need(getattr(self, name) > 0, f"{name} must be positive")
         need(self.initial_speed_mps >= 0, "initial_speed_mps must be >= 0")
@@ -351,6 +374,25 @@ class SynthConfig:
             lidar_rpy_deg=(0.0, 0.0, 0.0),
         )
 
+    def with_wheel_error(self, largest: float) -> SynthConfig:
+        """A copy whose wheel-diameter errors |e| are drawn in [0.4, 1] x ``largest``
+        (a fraction, e.g. 0.01 for 1 %; the defaults' 0.002..0.005 keep that ratio)."""
+        if not (np.isfinite(largest) and 0 <= largest < 0.2):
+            raise ParameterError(f"wheel error must be a fraction in [0, 0.2), got {largest}")
+        return dataclasses.replace(
+            self, diameter_error_min=WHEEL_ERROR_MIN_RATIO * largest, diameter_error_max=largest
+        )
+
+    def with_gyro_bias_deg_h(self, largest: float) -> SynthConfig:
+        """A copy whose gyro yaw-rate bias |b| is drawn in [0.5, 1] x ``largest`` deg/h
+        (the defaults' 1.5e-4..3e-4 rad/s, 31..62 deg/h, keep that ratio)."""
+        if not (np.isfinite(largest) and 0 <= largest <= 3600):
+            raise ParameterError(f"gyro bias must be in [0, 3600] deg/h, got {largest}")
+        rad_s = float(np.deg2rad(largest) / 3600.0)
+        return dataclasses.replace(
+            self, gyro_bias_min_rad_s=GYRO_BIAS_MIN_RATIO * rad_s, gyro_bias_max_rad_s=rad_s
+        )
+
     @property
     def beam_step_deg(self) -> float:
         """Angular resolution written to lidar_param.txt (the real file rounds 190/285)."""
@@ -392,11 +434,15 @@ class SynthConfig:
 
     def to_json(self) -> dict[str, Any]:
         """Plain JSON-able dict of every field (the image-rendering fields only when
-        ``stereo_images`` is on, so a drive without images records what it always did)."""
+        ``stereo_images`` is on, so a drive without images records what it always did;
+        ``world`` only when it is not 'city', so a city drive's record is as before)."""
+        skip = set() if self.stereo_images else set(STEREO_RENDER_FIELDS)
+        if self.world == "city":
+            skip.add("world")
         return {
             f.name: _jsonable(getattr(self, f.name))
             for f in dataclasses.fields(self)
-            if self.stereo_images or f.name not in STEREO_RENDER_FIELDS
+            if f.name not in skip
         }
 
 

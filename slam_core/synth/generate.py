@@ -44,7 +44,14 @@ from slam_core.synth.sensors import (
     signed_uniform,
 )
 from slam_core.synth.stereo import SceneLook, bayer_bg, draw_look, render_pair, stereo_rays
-from slam_core.synth.world import BUILDING, PARKED_CAR, POLE, City, build_city
+from slam_core.synth.world import BUILDING, PARKED_CAR, POLE, TREE, City
+from slam_core.synth.worlds import build_world
+from slam_core.synth.worldstats import (
+    facade_coverage,
+    intersection_passes,
+    kerb_profiles,
+    one_sided,
+)
 from slam_core.trajectory import Trajectory
 
 LIDAR_CHUNK_SCANS = 2048  # bounds memory: one chunk of ranges and its text at a time
@@ -55,6 +62,7 @@ _STREAMS = (
     "world", "route", "truth", "clock", "encoder", "fog", "lidar", "stereo_look", "stereo_camera",
 )  # fmt: skip
 STEREO_DIR = "stereo_images"
+STREET_REACH_M = 30.0  # kerb profiles (world stats): a side is bare if nothing this close
 
 
 class _Timer:
@@ -81,6 +89,8 @@ class Scene:
     city: City
     drive: Drive
     grid: BoxGrid
+    # What describes the world beyond the config (worlds.build_world); empty for 'city'.
+    description: dict[str, Any] = dataclasses.field(default_factory=dict)
 
 
 def _streams(seed: int) -> dict[str, np.random.Generator]:
@@ -91,13 +101,13 @@ def _streams(seed: int) -> dict[str, np.random.Generator]:
 
 
 def _scene(rngs: dict[str, np.random.Generator], duration_s: float, config: SynthConfig) -> Scene:
-    city = build_city(rngs["world"], config)
+    city, description = build_world(rngs["world"], config)
     drive = plan_drive(rngs["route"], city, duration_s, config)
     # World frame = the first vehicle pose (the route starts eastwards, yaw 0).
     start_xy = drive.xy[0].copy()
     city = city.shifted(-start_xy[0], -start_xy[1])
     drive = dataclasses.replace(drive, xy=drive.xy - start_xy)
-    return Scene(city, drive, build_grid(city.boxes))
+    return Scene(city, drive, build_grid(city.boxes), description)
 
 
 def build_scene(seed: int, duration_s: float, config: SynthConfig | None = None) -> Scene:
@@ -307,6 +317,10 @@ def generate_drive(
         },
         "timing_s": timer.seconds,
     }
+    if config.world != "city":  # a city drive's record stays as it always was
+        report["world"].update(
+            world_record(scene, since_start(encoder_t), truth_poses[:, :2], config)
+        )
     if config.stereo_images:
         report["stereo"] = {k: v for k, v in stereo_report.items() if k != "pairs"}
     # Timings vary run to run; keep them out of synth.json so the files stay reproducible.
@@ -314,6 +328,30 @@ def generate_drive(
     stored["config"] = config.to_json()
     (out / "synth.json").write_text(json.dumps(stored, indent=2) + "\n")
     return report
+
+
+def world_record(
+    scene: Scene, t_s: np.ndarray, xy: np.ndarray, config: SynthConfig
+) -> dict[str, Any]:
+    """The world style, what it offers a lidar along its streets, and the intersections
+    the drive passes ((N,) times in s and (N, 2) true positions in m), for synth.json."""
+    city = scene.city
+    profiles = kerb_profiles(city, reach_m=STREET_REACH_M)
+    sided = one_sided(profiles)
+    passes = intersection_passes(city, t_s, xy, radius_m=float(city.width_x.max()))
+    return {
+        "name": config.world,
+        "trees": city.count(TREE) // 2,  # a trunk and a crown each
+        **scene.description,
+        "streets": {
+            "facade_coverage": round(facade_coverage(profiles, config.sidewalk_m + 2.0), 4),
+            "one_sided_fraction": round(sided["fraction"], 4),
+            "one_sided_longest_m": sided["longest_m"],
+        },
+        "intersections_passed": [
+            {**p, "passes_s": [round(t, 3) for t in p["passes_s"]]} for p in passes
+        ],
+    }
 
 
 def _write_stereo_images(

@@ -91,9 +91,13 @@ def _walk(
     rng: np.random.Generator, city: City, length_m: float, config: SynthConfig
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Nodes (n, 2) int grid indices visited, cruise speed per edge (n-1,), stop dwell per
-    node (n,) (0 = no stop), and the start fraction along the first edge (1,)."""
+    node (n,) (0 = no stop), and the start fraction along the first edge (1,). A city
+    with a ``circuit`` is driven along it (the first heading must be east)."""
     nx, ny = len(city.street_x) - 1, len(city.street_y) - 1
-    node = np.array([int(rng.integers(0, nx)), int(rng.integers(0, ny + 1))])
+    if city.circuit:
+        node = np.array(city.circuit_start)
+    else:
+        node = np.array([int(rng.integers(0, nx)), int(rng.integers(0, ny + 1))])
     start_fraction = rng.uniform(0.25, 0.5, 1)
     heading = 0  # the drive starts eastwards, so the first pose has yaw 0
     nodes = [node.copy()]
@@ -115,6 +119,9 @@ def _walk(
         dwell.append(float(rng.uniform(config.stop_min_s, config.stop_max_s)) if stop else 0.0)
         if travelled > length_m:
             break
+        if city.circuit:
+            heading = city.circuit[len(speeds) % len(city.circuit)]
+            continue
         # Straight, left, right; never a U-turn, never off the grid.
         options = [heading, (heading + 1) % 4, (heading + 3) % 4]
         ok = np.array(

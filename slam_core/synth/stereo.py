@@ -16,10 +16,10 @@ z = 0 and the city's boxes through raycast's box grid (``trace``: the traversal 
 ``raycast.cast_ray``, also naming the box hit), up to a maximum distance; sky beyond.
 The ground is ``groundtex.ground_rgb`` box-filtered over the pixel's ground footprint;
 boxes are buildings (facade colour, window grid, roof), parked cars (body, glass band,
-dark sills) and poles, shaded by a fixed sun per face orientation only, so both cameras
-see identical surface colours (what SGBM needs). A small per-pixel sensor noise is
-hashed from the frame's seed. Output is RGB; ``bayer_bg`` mosaics it into the
-one-channel raw image the real camera writes.
+dark sills), poles and trees (trunk and crown), shaded by a fixed sun per face
+orientation only, so both cameras see identical surface colours (what SGBM needs). A
+small per-pixel sensor noise is hashed from the frame's seed. Output is RGB;
+``bayer_bg`` mosaics it into the one-channel raw image the real camera writes.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ from slam_core.synth.groundtex import (
     value_noise,
 )
 from slam_core.synth.raycast import BoxGrid
-from slam_core.synth.world import BUILDING, PARKED_CAR, POLE, City
+from slam_core.synth.world import BUILDING, PARKED_CAR, POLE, TREE, City
 
 # Sun direction (world frame, towards the sun): azimuth 0.8 rad from +x, elevation 0.6 rad.
 SUN = np.array([np.cos(0.6) * np.cos(0.8), np.cos(0.6) * np.sin(0.8), np.sin(0.6)])
@@ -101,6 +101,10 @@ def draw_look(rng: np.random.Generator, city: City, sidewalk_m: float) -> SceneL
     is_car = city.kinds == PARKED_CAR
     colour = np.where(is_car[:, None], car, facade)
     colour[city.kinds == POLE] = (112.0, 114.0, 120.0)
+    # Trees: a bark-brown trunk (standing on the ground) under a green crown.
+    tree = city.kinds == TREE
+    colour[tree] = (70.0, 112.0, 52.0)
+    colour[tree & (city.boxes[:, 6] == 0.0)] = (92.0, 70.0, 52.0)
     return SceneLook(
         ground=GroundLayout.from_city(city, sidewalk_m, seed),
         box_rgb=np.ascontiguousarray(np.clip(colour, 0, 255)),
