@@ -1,11 +1,12 @@
-"""Trajectory error: absolute trajectory error with and without an SE(2) alignment."""
+"""Trajectory error: absolute trajectory error with and without an SE(2) alignment, and
+the relative pose error per distance travelled (KITTI, evo)."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from slam_core.errors import GeometryError
-from slam_core.trajectory import Trajectory
+from slam_core.trajectory import Trajectory, wrap_angle
 
 
 def align_se2(src_xy: np.ndarray, dst_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -53,3 +54,74 @@ def trajectory_error(est: Trajectory, ref: Trajectory, align: bool = True) -> di
         aligned = est_xy @ rotation.T + translation
         result["aligned"] = _stats(np.linalg.norm(aligned - ref_pose[:, :2], axis=1))
     return result
+
+
+def _relative_motion(poses: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+    """(M, 3) motion [dx, dy, dyaw] from pose i to pose j in the frame of pose i, for (M,)
+    index arrays into (N, 3) poses [x, y, yaw] (m, rad)."""
+    d = poses[j, :2] - poses[i, :2]
+    c, s = np.cos(poses[i, 2]), np.sin(poses[i, 2])
+    return np.column_stack(
+        [c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], poses[j, 2] - poses[i, 2]]
+    )
+
+
+def distance_pairs(xy: np.ndarray, delta_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (i, j) along a path of (N, 2) positions (m): from the first pose, the
+    next pose once the distance travelled since the last chosen one reaches ``delta_m``,
+    and so on (evo's pairs for ``delta_unit`` metres, ``all_pairs`` off)."""
+    step = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    ids = [0]
+    travelled = 0.0
+    for k, d in enumerate(step, start=1):
+        travelled += float(d)
+        if travelled >= delta_m:
+            ids.append(k)
+            travelled = 0.0
+    chosen = np.array(ids, dtype=np.int64)
+    return chosen[:-1], chosen[1:]
+
+
+def relative_pose_error(
+    estimate: Trajectory, reference: Trajectory, delta_m: float = 100.0
+) -> dict[str, float | int]:
+    """Relative pose error per ``delta_m`` metres travelled, as KITTI and evo define it.
+
+    The reference is interpolated at the estimate's stamps inside their common time span;
+    poses are paired ``delta_m`` metres of reference path apart (``distance_pairs``); the
+    error of a pair is the relative motion of the reference composed with the inverse of
+    the estimate's, E = (Q_i^-1 Q_j)^-1 (P_i^-1 P_j) in SE(2). Returns the translation
+    error in % of the path between the pair and the rotation error in degrees per 100 m
+    (means over pairs, KITTI's figures), their RMSE in metres and degrees (evo's
+    ``evo_rpe --delta D --delta_unit m --pairs_from_reference`` with ``trans_part`` /
+    ``angle_deg``), the number of pairs and ``delta_m``. Alignment does not change it.
+    """
+    if not (np.isfinite(delta_m) and delta_m > 0):
+        raise GeometryError(f"delta_m must be a positive distance, got {delta_m}")
+    inside = (estimate.t_ns >= reference.t_ns[0]) & (estimate.t_ns <= reference.t_ns[-1])
+    if inside.sum() < 2:
+        raise GeometryError("estimate and reference share fewer than two stamps in time")
+    est = estimate.poses[inside]
+    ref = reference.interpolate(estimate.t_ns[inside])
+    step = np.linalg.norm(np.diff(ref[:, :2], axis=0), axis=1)
+    travelled = np.concatenate([[0.0], np.cumsum(step)])
+    i, j = distance_pairs(ref[:, :2], delta_m)
+    if len(i) == 0:
+        raise GeometryError(
+            f"the reference travels {travelled[-1]:.1f} m over the estimate's time span, "
+            f"less than one delta of {delta_m:g} m"
+        )
+    r_est, r_ref = _relative_motion(est, i, j), _relative_motion(ref, i, j)
+    # E = r_ref^-1 r_est; its translation R_ref^T (t_est - t_ref) has the norm of the
+    # difference, its rotation the difference of the yaw changes.
+    trans = np.linalg.norm(r_est[:, :2] - r_ref[:, :2], axis=1)
+    rot_deg = np.degrees(np.abs(wrap_angle(r_est[:, 2] - r_ref[:, 2])))
+    length = travelled[j] - travelled[i]
+    return {
+        "delta_m": float(delta_m),
+        "pairs": int(len(i)),
+        "translation_pct": float(np.mean(100.0 * trans / length)),
+        "rotation_deg_per_100m": float(np.mean(100.0 * rot_deg / length)),
+        "translation_rmse_m": float(np.sqrt(np.mean(trans**2))),
+        "rotation_rmse_deg": float(np.sqrt(np.mean(rot_deg**2))),
+    }

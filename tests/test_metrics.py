@@ -5,8 +5,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from slam_core.errors import GeometryError
 from slam_core.io.tum import read_tum, write_tum
-from slam_core.metrics import align_se2, trajectory_error
+from slam_core.metrics import align_se2, relative_pose_error, trajectory_error
 from slam_core.trajectory import Trajectory
 
 
@@ -49,3 +50,80 @@ def test_tum_round_trip_is_exact_in_time(tmp_path: Path) -> None:
     assert np.allclose(np.cos(back.yaw - traj.yaw), 1.0)
     first = (tmp_path / "t.tum").read_text().split()[0]
     assert first == "1544582648.123456789"
+
+
+# --- relative pose error ------------------------------------------------------------
+
+
+def _line(n: int, step: float, yaw_step: float = 0.0) -> Trajectory:
+    """n poses along x, ``step`` metres and ``yaw_step`` rad apart, 1 s apart."""
+    k = np.arange(n, dtype=np.float64)
+    t = 1_000_000_000_000 + np.arange(n, dtype=np.int64) * 1_000_000_000
+    return Trajectory(t, np.column_stack([step * k, np.zeros(n), yaw_step * k]))
+
+
+def test_relative_pose_error_of_a_hand_computed_case() -> None:
+    # Reference: 200 m straight at 1 m per pose; pairs (0, 100) and (100, 200).
+    # Estimate: 1.01 m per pose with the heading turning 0.0005 rad per pose (positions
+    # left on the line, so each pair's error is worked out below by hand).
+    ref, est = _line(201, 1.0), _line(201, 1.01, 0.0005)
+    rpe = relative_pose_error(est, ref, delta_m=100.0)
+    assert rpe["pairs"] == 2
+    # Pair 1 (yaw 0 at i): the estimate moves (101, 0) and turns 0.05 rad; the reference
+    # (100, 0) and 0: translation error 1 m. Pair 2 (yaw 0.05 at i): the estimate moves
+    # 101 (cos 0.05, -sin 0.05) = (100.8738, -5.0479): error sqrt(0.8738^2 + 5.0479^2).
+    e2 = np.hypot(101 * np.cos(0.05) - 100, 101 * np.sin(0.05))
+    assert e2 == pytest.approx(5.1230, abs=1e-4)
+    assert rpe["translation_pct"] == pytest.approx((1.0 + e2) / 2)  # per 100 m of path
+    assert rpe["translation_rmse_m"] == pytest.approx(np.sqrt((1.0 + e2**2) / 2))
+    assert rpe["rotation_deg_per_100m"] == pytest.approx(np.degrees(0.05))
+    assert rpe["rotation_rmse_deg"] == pytest.approx(np.degrees(0.05))
+
+
+def test_relative_pose_error_ignores_a_rigid_motion_and_sees_a_scale_error() -> None:
+    ref = _random_traj(2000, seed=9)
+    a = 0.8
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    moved = Trajectory(ref.t_ns, np.column_stack([ref.xy @ rot.T + [40.0, -7.0], ref.yaw + a]))
+    rpe = relative_pose_error(moved, ref, delta_m=50.0)
+    assert rpe["pairs"] > 5
+    assert rpe["translation_pct"] == pytest.approx(0.0, abs=1e-9)
+    assert rpe["rotation_deg_per_100m"] == pytest.approx(0.0, abs=1e-9)
+    line = _line(500, 1.0)
+    scaled = Trajectory(line.t_ns, np.column_stack([1.02 * line.xy, line.yaw]))
+    assert relative_pose_error(scaled, line, 50.0)["translation_pct"] == pytest.approx(2.0)
+
+
+def test_relative_pose_error_refuses_a_path_shorter_than_delta() -> None:
+    with pytest.raises(GeometryError, match="less than one delta of 100 m"):
+        relative_pose_error(_line(50, 1.0), _line(50, 1.0), 100.0)
+
+
+def test_relative_pose_error_equals_evo_rpe_in_metres() -> None:
+    evo_metrics = pytest.importorskip("evo.core.metrics")
+    from evo.core.trajectory import PoseTrajectory3D
+
+    rng = np.random.default_rng(3)
+    n = 3000
+    yaw = np.cumsum(rng.normal(0.0, 0.03, n))
+    xy = np.cumsum(np.column_stack([np.cos(yaw), np.sin(yaw)]) * rng.uniform(0.5, 1.5, (n, 1)), 0)
+    t = 1_000_000_000_000 + np.arange(n, dtype=np.int64) * 100_000_000
+    ref = Trajectory(t, np.column_stack([xy, yaw]))
+    est = Trajectory(t, ref.poses + np.cumsum(rng.normal(0.0, [0.05, 0.05, 0.002], (n, 3)), 0))
+
+    def to_evo(traj: Trajectory) -> PoseTrajectory3D:
+        q = np.column_stack([np.cos(traj.yaw / 2), np.zeros((n, 2)), np.sin(traj.yaw / 2)])
+        xyz = np.column_stack([traj.xy, np.zeros(n)])
+        return PoseTrajectory3D(xyz, q, (traj.t_ns - t[0]) / 1e9)
+
+    ours = relative_pose_error(est, ref, delta_m=100.0)
+    for relation, key in (
+        (evo_metrics.PoseRelation.translation_part, "translation_rmse_m"),
+        (evo_metrics.PoseRelation.rotation_angle_deg, "rotation_rmse_deg"),
+    ):
+        rpe = evo_metrics.RPE(
+            relation, delta=100.0, delta_unit=evo_metrics.Unit.meters, pairs_from_reference=True
+        )
+        rpe.process_data((to_evo(ref), to_evo(est)))
+        assert len(rpe.error) == ours["pairs"]
+        assert rpe.get_statistic(evo_metrics.StatisticsType.rmse) == pytest.approx(ours[key])
