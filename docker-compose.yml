@@ -10,12 +10,14 @@ x-slam-env: &slam-env
   SLAM_STORAGE_ROOT: /data
   SLAM_API_KEYS: ${SLAM_API_KEYS:-demo-key}
   SLAM_CHUNK_SCANS: ${SLAM_CHUNK_SCANS:-2000}
-  # How soon work of a killed worker is taken up again: the broker redelivers an unacked
-  # chunk after the visibility timeout; the sweeper re-sends a job idle for STALL_AFTER.
+  # How soon work of a killed worker is taken up again: the sweeper re-sends the step of
+  # a job whose lock expired with its holder (LOCK_TTL + SWEEP_INTERVAL, ~20 s); the broker
+  # redelivers an unacked chunk after the visibility timeout; a job idle for STALL_AFTER
+  # is re-sent.
   SLAM_VISIBILITY_TIMEOUT_S: ${SLAM_VISIBILITY_TIMEOUT_S:-600}
   SLAM_STALL_AFTER_S: ${SLAM_STALL_AFTER_S:-900}
-  SLAM_SWEEP_INTERVAL_S: ${SLAM_SWEEP_INTERVAL_S:-30}
-  SLAM_LOCK_TTL_S: ${SLAM_LOCK_TTL_S:-30}
+  SLAM_SWEEP_INTERVAL_S: ${SLAM_SWEEP_INTERVAL_S:-5}
+  SLAM_LOCK_TTL_S: ${SLAM_LOCK_TTL_S:-15}
 
 services:
   redis:

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import json
+import secrets
 import time
 from typing import Any, cast
 
 import redis
 
-from service.jobs_store import _decode, _encode, new_id, now_iso
+from service.jobs_store import _EXTEND, _RELEASE, _decode, _encode, new_id, now_iso
 
 
 class DatasetStore:
@@ -45,6 +46,13 @@ class DatasetStore:
             pipe.hgetall(self.key(dataset_id))
         return [_decode(raw) for raw in pipe.execute() if raw]
 
+    def count(self, owner: str) -> int:
+        return int(self.r.zcard(self.owner_index(owner)))
+
+    def stored_bytes(self, owner: str) -> int:
+        """Disk bytes of the key's datasets (unpacked size; upload size for old records)."""
+        return sum(int(r.get("stored_bytes", r["size_bytes"])) for r in self.for_owner(owner))
+
     def delete(self, record: dict[str, Any]) -> None:
         pipe = self.r.pipeline()
         pipe.delete(self.key(record["id"]))
@@ -72,32 +80,69 @@ class UploadStore:
             "sha256": sha256,
             "created_at": now_iso(),
         }
-        self.r.hset(self.key(record["id"]), mapping=_encode(record))
-        self.r.expire(self.key(record["id"]), self.ttl_s)
+        pipe = self.r.pipeline()
+        pipe.hset(self.key(record["id"]), mapping=_encode(record))
+        pipe.expire(self.key(record["id"]), self.ttl_s)
+        pipe.zadd(self.owner_index(owner), {record["id"]: time.time() + self.ttl_s})
+        pipe.execute()
         return record
 
-    def mark_committed(self, upload_id: str, dataset_id: str) -> None:
+    @staticmethod
+    def owner_index(owner: str) -> str:
+        """Open uploads of a key, scored by when their record expires."""
+        return f"slam:uploads:owner:{owner}"
+
+    def open_uploads(self, owner: str) -> list[dict[str, Any]]:
+        """The key's unfinished uploads (expired ones are dropped from the index first)."""
+        index = self.owner_index(owner)
+        self.r.zremrangebyscore(index, "-inf", time.time())
+        ids = cast(list[str], self.r.zrange(index, 0, -1))
+        pipe = self.r.pipeline()
+        for upload_id in ids:
+            pipe.hgetall(self.key(upload_id))
+        records = [_decode(raw) for raw in pipe.execute() if raw]
+        return [r for r in records if not r.get("dataset_id")]
+
+    def mark_committed(self, upload_id: str, owner: str, dataset_id: str) -> None:
         """Keep the record a while after commit so a retried commit gets the same dataset."""
-        self.r.hset(self.key(upload_id), "dataset_id", json.dumps(dataset_id))
-        self.r.expire(self.key(upload_id), 24 * 3600)
+        pipe = self.r.pipeline()
+        pipe.hset(self.key(upload_id), "dataset_id", json.dumps(dataset_id))
+        pipe.expire(self.key(upload_id), 24 * 3600)
+        pipe.zrem(self.owner_index(owner), upload_id)
+        pipe.execute()
 
     def get(self, upload_id: str) -> dict[str, Any] | None:
         raw = cast(dict[str, str], self.r.hgetall(self.key(upload_id)))
         return _decode(raw) if raw else None
 
-    def touch(self, upload_id: str) -> None:
-        self.r.expire(self.key(upload_id), self.ttl_s)
+    def touch(self, upload_id: str, owner: str) -> None:
+        pipe = self.r.pipeline()
+        pipe.expire(self.key(upload_id), self.ttl_s)
+        pipe.zadd(self.owner_index(owner), {upload_id: time.time() + self.ttl_s}, xx=True)
+        pipe.execute()
 
-    def delete(self, upload_id: str) -> None:
-        self.r.delete(self.key(upload_id), self.lock_key(upload_id))
+    def delete(self, upload_id: str, owner: str) -> None:
+        pipe = self.r.pipeline()
+        pipe.delete(self.key(upload_id), self.lock_key(upload_id))
+        pipe.zrem(self.owner_index(owner), upload_id)
+        pipe.execute()
 
     @staticmethod
     def lock_key(upload_id: str) -> str:
         return f"slam:upload:{upload_id}:lock"
 
-    def try_lock(self, upload_id: str, ttl_s: int = 600) -> bool:
-        """One writer per upload at a time (a retried client may overlap its old request)."""
-        return bool(self.r.set(self.lock_key(upload_id), "1", nx=True, ex=ttl_s))
+    def try_lock(self, upload_id: str, ttl_s: float) -> str | None:
+        """One writer per upload at a time (a retried client may overlap its old request).
 
-    def unlock(self, upload_id: str) -> None:
-        self.r.delete(self.lock_key(upload_id))
+        Returns the holder's token. The TTL is short and renewed by the holder
+        (:meth:`renew`), so the lock of a killed API process frees itself quickly.
+        """
+        token = secrets.token_hex(16)
+        ok = self.r.set(self.lock_key(upload_id), token, nx=True, px=int(ttl_s * 1000))
+        return token if ok else None
+
+    def renew(self, upload_id: str, token: str, ttl_s: float) -> bool:
+        return bool(self.r.eval(_EXTEND, 1, self.lock_key(upload_id), token, int(ttl_s * 1000)))
+
+    def unlock(self, upload_id: str, token: str) -> None:
+        self.r.eval(_RELEASE, 1, self.lock_key(upload_id), token)

@@ -11,6 +11,7 @@ from fastapi import Depends, HTTPException, Request, status
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from service.datasets_store import DatasetStore, UploadStore
+from service.ingest import Ingester
 from service.jobs_store import JobStore
 from service.queue import TaskQueue
 from service.settings import Settings, get_settings
@@ -89,3 +90,15 @@ def get_queue(request: Request) -> TaskQueue:
 
 
 QueueDep = Annotated[TaskQueue, Depends(get_queue)]
+
+
+async def get_ingester(request: Request, settings: SettingsDep) -> Ingester:
+    """One per app, made on first use (async: runs on the event loop, so no race)."""
+    state = request.app.state
+    if getattr(state, "ingester", None) is None:
+        state.ingester = Ingester(settings)
+    ingester: Ingester = state.ingester
+    return ingester
+
+
+IngesterDep = Annotated[Ingester, Depends(get_ingester)]

@@ -1,51 +1,54 @@
-"""From a received archive to a registered dataset: unpack safely, validate, register.
+"""From a received upload to a registered dataset: stage, validate, register.
 
-Runs in a worker thread of the API process (it reads the whole dataset once). Every step
-works under ``tmp/`` of the storage root; only a dataset that passed the core's reader is
-renamed into ``datasets/`` and then registered, so a refused upload leaves nothing behind.
+Staging (unpacking an archive, or placing a CARMEN log) streams in fixed blocks in the
+API process. Validation runs the core's reader, which holds a whole dataset's arrays, in
+a child process with an address-space limit (``ingest_memory_bytes``), so the API's own
+memory does not grow with what an upload contains. At most ``max_concurrent_ingests``
+run at once per API process (:class:`IngestSlots`; the route answers 429 past that).
+
+Every step works under ``tmp/`` of the storage root; only a dataset that passed the
+reader is renamed into ``datasets/`` and then registered, so a refused upload leaves
+nothing behind. Refusals are the core's own errors (``DatasetError``, ``ArchiveError``),
+which the API's one handler answers with 422.
 """
 
 from __future__ import annotations
 
+import multiprocessing
 import os
+import resource
 import shutil
+import threading
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from service.archive import ArchiveError, sniff_format, unpack_archive
 from service.datasets_store import DatasetStore
 from service.jobs_store import now_iso
 from service.settings import Settings
 from service.storage import Storage
-from slam_core.errors import DatasetError, SlamError
-from slam_core.io.carmen import is_carmen_log
-from slam_core.io.dataset import dataset_facts, open_dataset
+from slam_core.errors import DatasetError
+from slam_core.io.dataset import dataset_facts, open_dataset, stage_upload
 
 
-class IngestError(Exception):
-    """The upload was refused; ``status`` is the HTTP status to answer with."""
+class IngestSlots:
+    """A non-blocking counter of the ingests running in this process."""
 
-    def __init__(self, status: int, message: str) -> None:
-        super().__init__(message)
-        self.status = status
-        self.message = message
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        self._sem = threading.BoundedSemaphore(limit)
 
-
-def describe_dataset_error(exc: DatasetError, root: Path) -> str:
-    """The reader's message with the file named relative to the dataset root."""
-    if exc.file is None:
-        return f"invalid dataset: {exc.reason}"
-    file_path = Path(exc.file)
-    try:
-        shown = str(file_path.resolve().relative_to(root.resolve())) or "."
-    except ValueError:
-        shown = file_path.name
-    where = [shown]
-    if exc.line is not None:
-        where.append(f"line {exc.line}")
-    if exc.field is not None:
-        where.append(exc.field)
-    return f"invalid dataset: {', '.join(where)}: {exc.reason}"
+    @contextmanager
+    def take(self) -> Any:
+        """Yields True with a slot held, or False when all are taken (nothing held)."""
+        got = self._sem.acquire(blocking=False)
+        try:
+            yield got
+        finally:
+            if got:
+                self._sem.release()
 
 
 def _facts(raw: dict[str, Any]) -> dict[str, Any]:
@@ -63,9 +66,83 @@ def _facts(raw: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def ingest_archive(
+def _limit_memory(memory_bytes: int) -> None:
+    """In each child, once: the address-space limit (a bigger read gets MemoryError)."""
+    resource.setrlimit(resource.RLIMIT_AS, (memory_bytes, memory_bytes))
+
+
+def validate_dataset(root: str) -> dict[str, Any]:
+    """In the child: read the dataset with the core's reader; return its facts."""
+    try:
+        return _facts(dataset_facts(open_dataset(root)))
+    except MemoryError:
+        limit = resource.getrlimit(resource.RLIMIT_AS)[0]
+        raise DatasetError(f"needs more than {limit >> 20} MiB of memory to read") from None
+
+
+class Validator:
+    """Child processes that read datasets; each is replaced after a few datasets, so memory
+    a big one left fragmented goes back to the system."""
+
+    TASKS_PER_CHILD = 8
+
+    def __init__(self, workers: int, memory_bytes: int) -> None:
+        self.workers = workers
+        self.memory_bytes = memory_bytes
+        self._lock = threading.Lock()
+        self._pool: ProcessPoolExecutor | None = None
+
+    def _executor(self) -> ProcessPoolExecutor:
+        with self._lock:
+            if self._pool is None:
+                self._pool = ProcessPoolExecutor(
+                    self.workers,
+                    mp_context=multiprocessing.get_context("spawn"),
+                    initializer=_limit_memory,
+                    initargs=(self.memory_bytes,),
+                    max_tasks_per_child=self.TASKS_PER_CHILD,
+                )
+            return self._pool
+
+    def facts(self, root: Path) -> dict[str, Any]:
+        pool = self._executor()
+        try:
+            return pool.submit(validate_dataset, str(root)).result()
+        except BrokenProcessPool:
+            # The child died (killed by the kernel, or a crash in a native reader): the
+            # pool is unusable now, so the next ingest gets a new one.
+            with self._lock:
+                if self._pool is pool:
+                    self._pool = None
+            pool.shutdown(wait=False)
+            raise DatasetError(
+                "the dataset reader died while reading this dataset (out of memory?)"
+            ) from None
+
+    def close(self) -> None:
+        with self._lock:
+            if self._pool is not None:
+                self._pool.shutdown(wait=False, cancel_futures=True)
+                self._pool = None
+
+
+class Ingester:
+    """What an API process holds for ingests: the slots and the validating children."""
+
+    def __init__(self, settings: Settings) -> None:
+        self.slots = IngestSlots(settings.max_concurrent_ingests)
+        self.validator = Validator(settings.max_concurrent_ingests, settings.ingest_memory_bytes)
+
+
+def _tree_bytes(root: Path) -> int:
+    return sum(
+        (Path(folder) / name).stat().st_size for folder, _, names in os.walk(root) for name in names
+    )
+
+
+def ingest_upload(
     *,
-    archive: Path,
+    upload: Path,
     owner: str,
     name: str,
     sha256: str,
@@ -73,42 +150,24 @@ def ingest_archive(
     settings: Settings,
     storage: Storage,
     datasets: DatasetStore,
+    validator: Validator,
 ) -> dict[str, Any]:
-    """Unpack and validate ``archive`` (removed afterwards) and register the dataset."""
+    """Stage and validate ``upload`` (removed afterwards) and register the dataset."""
     unpack_dir = storage.temp_path("unpack")
     try:
         try:
-            if is_carmen_log(archive):
-                # A CARMEN laser log (plain or gzip) is a dataset by itself.
-                kind = "carmen"
-                root = unpack_dir / "data"
-                root.mkdir(parents=True)
-                with archive.open("rb") as fh:
-                    suffix = ".log.gz" if fh.read(2) == b"\x1f\x8b" else ".log"
-                shutil.move(archive, root / f"carmen{suffix}")
-            else:
-                kind = sniff_format(archive)
-                root = unpack_archive(
-                    archive,
-                    unpack_dir,
-                    max_bytes=settings.max_unpacked_bytes,
-                    max_files=settings.max_unpacked_files,
-                )
-        except ArchiveError as exc:
-            raise IngestError(422, f"invalid archive: {exc}") from exc
+            kind, root = stage_upload(
+                upload,
+                unpack_dir,
+                max_bytes=settings.max_unpacked_bytes,
+                max_files=settings.max_unpacked_files,
+            )
         finally:
-            archive.unlink(missing_ok=True)
+            upload.unlink(missing_ok=True)
         try:
-            dataset = open_dataset(root)
-            facts = _facts(dataset_facts(dataset))
+            facts = validator.facts(root)
         except DatasetError as exc:
-            raise IngestError(422, describe_dataset_error(exc, root)) from exc
-        except SlamError as exc:
-            raise IngestError(422, f"invalid dataset: {exc}") from exc
-        except (ValueError, IndexError, UnicodeError) as exc:
-            # The reader should say DatasetError; a stray parse error is still bad input.
-            raise IngestError(422, f"invalid dataset: {type(exc).__name__}: {exc}") from exc
-        del dataset
+            raise exc.relative_to(root) from None
 
         dataset_id = DatasetStore.new_id()
         final = storage.dataset_data(dataset_id)
@@ -120,6 +179,7 @@ def ingest_archive(
             "name": name,
             "sha256": sha256,
             "size_bytes": size,
+            "stored_bytes": _tree_bytes(final),
             "format": kind,
             "created_at": now_iso(),
             "facts": facts,
@@ -132,4 +192,4 @@ def ingest_archive(
         return record
     finally:
         shutil.rmtree(unpack_dir, ignore_errors=True)
-        archive.unlink(missing_ok=True)
+        upload.unlink(missing_ok=True)

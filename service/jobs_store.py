@@ -48,7 +48,7 @@ def redis_client(url: str, retries: int = 40) -> redis.Redis:
     """A client that rides out a Redis restart: it retries on connection errors.
 
     40 retries with backoff capped at 2 s wait about a minute (workers); the API uses
-    fewer, so a request fails with 503 in seconds rather than hanging.
+    :func:`api_redis_client`, so a request fails with 503 in seconds rather than hanging.
     """
     return redis.Redis.from_url(
         url,
@@ -57,6 +57,23 @@ def redis_client(url: str, retries: int = 40) -> redis.Redis:
         socket_connect_timeout=5,
         health_check_interval=10,
         retry=Retry(ExponentialBackoff(cap=2.0, base=0.05), retries=retries),
+        retry_on_error=[redis.ConnectionError, redis.TimeoutError],
+    )
+
+
+def api_redis_client(url: str) -> redis.Redis:
+    """The API's client: a request fails within about 2 s (then 503) while Redis is down.
+
+    Connection refused comes back at once; an unreachable host costs the connect timeout.
+    Two retries ride out a dropped connection (a restarted Redis) without a visible error.
+    """
+    return redis.Redis.from_url(
+        url,
+        decode_responses=True,
+        socket_timeout=1.5,
+        socket_connect_timeout=0.5,
+        health_check_interval=10,
+        retry=Retry(ExponentialBackoff(cap=0.2, base=0.05), retries=2),
         retry_on_error=[redis.ConnectionError, redis.TimeoutError],
     )
 
@@ -97,6 +114,32 @@ return 0
 _RELEASE = """
 if redis.call('get', KEYS[1]) == ARGV[1] then
   return redis.call('del', KEYS[1])
+end
+return 0
+"""
+# The job lock plus its claim: the claim has no TTL, so a claim without its lock means the
+# holder died (or stalled past the TTL) inside a step.
+_ACQUIRE_JOB = """
+if redis.call('set', KEYS[1], ARGV[1], 'NX', 'PX', ARGV[2]) then
+  redis.call('set', KEYS[2], ARGV[1])
+  return 1
+end
+return 0
+"""
+_RELEASE_JOB = """
+local n = 0
+if redis.call('get', KEYS[1]) == ARGV[1] then
+  n = redis.call('del', KEYS[1])
+end
+if redis.call('get', KEYS[2]) == ARGV[1] then
+  redis.call('del', KEYS[2])
+end
+return n
+"""
+_TAKE_ORPHAN = """
+if redis.call('exists', KEYS[1]) == 0 and redis.call('exists', KEYS[2]) == 1 then
+  redis.call('del', KEYS[2])
+  return 1
 end
 return 0
 """
@@ -208,7 +251,7 @@ class JobStore:
 
     def delete(self, job: dict[str, Any]) -> None:
         pipe = self.r.pipeline()
-        pipe.delete(self.key(job["id"]), self.chunk_log_key(job["id"]))
+        pipe.delete(self.key(job["id"]), self.chunk_log_key(job["id"]), self.claim_key(job["id"]))
         pipe.zrem(self.owner_index(job["owner"]), job["id"])
         pipe.srem(self.dataset_index(job["dataset_id"]), job["id"])
         pipe.srem(ACTIVE_SET, job["id"])
@@ -231,16 +274,26 @@ class JobStore:
     def lock_key(job_id: str) -> str:
         return f"slam:job:{job_id}:lock"
 
+    @staticmethod
+    def claim_key(job_id: str) -> str:
+        return f"slam:job:{job_id}:claim"
+
     def acquire_lock(self, job_id: str, ttl_s: float) -> str | None:
         token = secrets.token_hex(16)
-        ok = self.r.set(self.lock_key(job_id), token, nx=True, px=int(ttl_s * 1000))
+        keys = (self.lock_key(job_id), self.claim_key(job_id))
+        ok = self.r.eval(_ACQUIRE_JOB, 2, *keys, token, int(ttl_s * 1000))
         return token if ok else None
 
     def extend_lock(self, job_id: str, token: str, ttl_s: float) -> bool:
         return bool(self.r.eval(_EXTEND, 1, self.lock_key(job_id), token, int(ttl_s * 1000)))
 
     def release_lock(self, job_id: str, token: str) -> None:
-        self.r.eval(_RELEASE, 1, self.lock_key(job_id), token)
+        self.r.eval(_RELEASE_JOB, 2, self.lock_key(job_id), self.claim_key(job_id), token)
+
+    def take_orphan(self, job_id: str) -> bool:
+        """True (once) when the lock expired without release: its holder died in a step."""
+        keys = (self.lock_key(job_id), self.claim_key(job_id))
+        return bool(self.r.eval(_TAKE_ORPHAN, 2, *keys))
 
     def holds_lock(self, job_id: str, token: str) -> bool:
         return self.r.get(self.lock_key(job_id)) == token

@@ -6,15 +6,16 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 import redis
-from fastapi import FastAPI, Request, status
+from fastapi import FastAPI, status
 from fastapi.responses import JSONResponse
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from service.jobs_store import redis_client
+from service.errors import install_error_handlers
+from service.jobs_store import api_redis_client
 from service.queue import TaskQueue
 from service.routes import datasets, health, jobs
 from service.settings import Settings, get_settings
-from service.storage import Storage, StorageError
+from service.storage import Storage
 
 
 class HeaderLimitMiddleware:
@@ -52,7 +53,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         storage.ensure_layout()
         storage.sweep("tmp", max_age_s=24 * 3600)
         storage.sweep("uploads", max_age_s=settings.upload_ttl_s)
-        app.state.redis = redis_client(settings.redis_url, retries=8)
+        app.state.redis = api_redis_client(settings.redis_url)
         # Readiness answers at once: no retries, short timeouts.
         app.state.redis_probe = redis.Redis.from_url(
             settings.redis_url, socket_timeout=1, socket_connect_timeout=1
@@ -78,17 +79,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.dependency_overrides[get_settings] = lambda: settings
     app.add_middleware(HeaderLimitMiddleware, max_bytes=settings.max_header_bytes)
 
-    @app.exception_handler(StorageError)
-    async def _storage_error(request: Request, exc: StorageError) -> JSONResponse:
-        return JSONResponse({"detail": str(exc)}, status_code=status.HTTP_400_BAD_REQUEST)
-
-    @app.exception_handler(redis.ConnectionError)
-    async def _redis_down(request: Request, exc: redis.ConnectionError) -> JSONResponse:
-        return JSONResponse(
-            {"detail": "job database unreachable, retry shortly"},
-            status_code=status.HTTP_503_SERVICE_UNAVAILABLE,
-            headers={"Retry-After": "5"},
-        )
+    install_error_handlers(app)
 
     app.include_router(health.router)
     app.include_router(datasets.router)

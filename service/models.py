@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Any
+from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidatorFunctionWrapHandler, WrapValidator
 
 from service.jobs_store import JobState
 from slam_core.config import RunParams
@@ -13,8 +13,28 @@ from slam_core.config import RunParams
 ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
 
 
+class FieldError(BaseModel):
+    loc: str = Field(description="Dotted path of the field, e.g. `params.particles`.")
+    msg: str
+    type: str
+
+
 class Message(BaseModel):
+    """Every error body: ``detail`` says what is wrong; validation errors list the fields."""
+
     detail: str
+    errors: list[FieldError] | None = None
+
+
+def _strict_params(value: Any, handler: ValidatorFunctionWrapHandler) -> Any:
+    # The API takes no "30" for an int and no true for a number (the CLI may stay lax):
+    # strictness has to be asked for at validation time to reach nested models.
+    if isinstance(value, dict):
+        return RunParams.model_validate(value, strict=True)
+    return handler(value)
+
+
+StrictRunParams = Annotated[RunParams, WrapValidator(_strict_params)]
 
 
 class Health(BaseModel):
@@ -56,7 +76,7 @@ class DatasetList(BaseModel):
 
 
 class UploadCreate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
 
     name: str = Field("dataset", min_length=1, max_length=200)
     size: int = Field(gt=0, description="Total bytes of the archive.")
@@ -77,10 +97,10 @@ class UploadPublic(BaseModel):
 
 # --- jobs --------------------------------------------------------------------------------
 class JobCreate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
 
     dataset_id: str = Field(pattern=ID_PATTERN)
-    params: RunParams = Field(default_factory=RunParams)
+    params: StrictRunParams = Field(default_factory=RunParams)
     chunk_scans: int | None = Field(
         None, ge=1, description="Scans per chunk task (server default when omitted)."
     )

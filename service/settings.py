@@ -48,6 +48,33 @@ class Settings(BaseSettings):
         default=16 * 1024, gt=0, description="Larger request heads get 431."
     )
     upload_ttl_s: int = Field(default=7 * 24 * 3600, gt=0, description="Unfinished uploads expire.")
+    upload_lock_ttl_s: float = Field(
+        default=20.0,
+        gt=0,
+        description=(
+            "Lock of an upload while a part streams or a commit runs; renewed at 1/3, so a "
+            "killed API frees it within this."
+        ),
+    )
+    max_concurrent_ingests: int = Field(
+        default=2,
+        gt=0,
+        description="Uploads unpacked and validated at once per API process; more get 429.",
+    )
+    ingest_memory_bytes: int = Field(
+        default=3 * GIB,
+        gt=0,
+        description="Address-space limit of the child process that validates a dataset.",
+    )
+
+    # --- per-key quotas (429 beyond them) ------------------------------------------------
+    quota_open_uploads: int = Field(default=20, gt=0, description="Unfinished uploads per key.")
+    quota_datasets: int = Field(default=200, gt=0, description="Registered datasets per key.")
+    quota_stored_bytes: int = Field(
+        default=200 * GIB,
+        gt=0,
+        description="Bytes per key: unpacked datasets plus the declared size of open uploads.",
+    )
 
     # --- jobs and workers ----------------------------------------------------------------
     chunk_scans: int = Field(default=2000, gt=0, description="Default scans per chunk task.")
@@ -69,10 +96,15 @@ class Settings(BaseSettings):
         default=3, gt=0, description="Only every n-th of those looks scans Redis."
     )
     lock_ttl_s: float = Field(
-        default=30.0, gt=0, description="Per-job lock lifetime; heartbeat at 1/3."
+        default=15.0,
+        gt=0,
+        description=(
+            "Per-job lock lifetime; heartbeat at 1/3. A job whose worker died is sent again "
+            "within this plus the sweep interval."
+        ),
     )
     sweep_interval_s: float = Field(
-        default=30.0, gt=0, description="How often a worker looks for stalled jobs."
+        default=5.0, gt=0, description="How often a worker looks for stalled or orphaned jobs."
     )
     stall_after_s: float = Field(
         default=900.0,

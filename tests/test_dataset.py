@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from slam_core.errors import DatasetError
-from slam_core.io.archive import extract_archive
+from slam_core.io.archive import unpack_archive
 from slam_core.io.dataset import open_dataset
 
 
@@ -185,9 +185,9 @@ def _zip_with(names: dict[str, bytes], path: Path, link: str | None = None) -> P
 @pytest.mark.parametrize(
     ("names", "link", "pattern"),
     [
-        ({"../evil.txt": b"x"}, None, "escapes the archive"),
+        ({"../evil.txt": b"x"}, None, "climbs out of the archive"),
         ({"/abs/evil.txt": b"x"}, None, "absolute path"),
-        ({"ok.txt": b"x"}, "link", "is a link"),
+        ({"ok.txt": b"x"}, "link", "symbolic link"),
     ],
 )
 def test_unsafe_archives_refused_and_nothing_left(
@@ -196,7 +196,7 @@ def test_unsafe_archives_refused_and_nothing_left(
     archive = _zip_with(names, tmp_path / "a.zip", link)
     dest = tmp_path / "out"
     with pytest.raises(DatasetError, match=pattern):
-        extract_archive(archive, dest)
+        unpack_archive(archive, dest)
     assert not dest.exists() and not (tmp_path / "evil.txt").exists()
 
 
@@ -205,8 +205,8 @@ def test_archive_bomb_capped(tmp_path: Path) -> None:
     with zipfile.ZipFile(archive, "w", compression=zipfile.ZIP_DEFLATED) as zf:
         zf.writestr("zeros.bin", b"\0" * (20 << 20))
     assert archive.stat().st_size < 100_000
-    with pytest.raises(DatasetError, match="size cap|more than"):
-        extract_archive(archive, tmp_path / "out", max_bytes=1 << 20)
+    with pytest.raises(DatasetError, match="more than"):
+        unpack_archive(archive, tmp_path / "out", max_bytes=1 << 20)
     assert not (tmp_path / "out").exists()
 
 

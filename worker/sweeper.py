@@ -1,10 +1,18 @@
-"""Re-sending the next step of a stalled job.
+"""Re-sending the next step of a job whose worker died, in seconds rather than minutes.
 
-Late ack and redelivery cover a worker that dies while it holds a task. One gap remains
-in the Redis transport: a message popped from the queue by a worker that is killed before
-it records the message as unacknowledged is gone. A job whose record has not changed for
-``stall_after_s`` and whose lock nobody holds is therefore given its next step again. A
-needless re-send is harmless: the step runner drops duplicates.
+Late ack and redelivery cover a worker whose pool process dies (its main process
+requeues the task at once). When the whole worker dies, its unacked message comes back
+only after the broker's visibility timeout (10 minutes). The sweeper does not wait:
+
+- orphaned: the job's lock expired while its claim (set with the lock, removed only by
+  release) remains, so the holder died inside a step. Sent again at once: within the
+  lock TTL plus one sweep interval of the death.
+- unsent: the last step was committed but its successor never sent (the holder died
+  between release and send; ``enqueued_step < steps_done``). Sent again.
+- stalled: unchanged for ``stall_after_s`` and unlocked (a message popped by a worker
+  killed before it recorded it as unacknowledged). Sent again.
+
+A needless re-send is harmless: the step runner drops duplicates (exactly-once steps).
 """
 
 from __future__ import annotations
@@ -12,6 +20,7 @@ from __future__ import annotations
 import logging
 import threading
 from datetime import UTC, datetime
+from typing import Any
 
 from service.jobs_store import TERMINAL_STATES, JobState
 from worker.runner import WorkerContext
@@ -21,26 +30,38 @@ log = logging.getLogger(__name__)
 SWEEP_LOCK = "slam:sweeper:lock"
 
 
+def _why_resend(ctx: WorkerContext, job: dict[str, Any], stall_after_s: float) -> str | None:
+    job_id = job["id"]
+    if ctx.jobs.take_orphan(job_id):
+        return "its worker died during a step"
+    if ctx.jobs.is_locked(job_id):
+        return None  # a step is running (its heartbeat keeps the lock)
+    age = (datetime.now(UTC) - datetime.fromisoformat(job["updated_at"])).total_seconds()
+    # Past one lock TTL, a holder that committed has had ample time to send.
+    if int(job["enqueued_step"]) < int(job["steps_done"]) and age > ctx.settings.lock_ttl_s:
+        return "the next step was never sent"
+    if age >= stall_after_s:
+        return f"no progress for {age:.0f} s"
+    return None
+
+
 def sweep_stalled(ctx: WorkerContext, stall_after_s: float) -> list[str]:
-    """Send the due step of every stalled active job; returns their ids."""
+    """Send the due step of every orphaned, unsent or stalled active job; returns their ids."""
     resent = []
-    now = datetime.now(UTC)
     for job_id in ctx.jobs.active_ids():
         job = ctx.jobs.get(job_id)
         if job is None or JobState(job["state"]) in TERMINAL_STATES:
             ctx.jobs.forget_active(job_id)
             continue
-        if ctx.jobs.is_locked(job_id):
-            continue  # a step is running (its heartbeat keeps the lock)
-        age = (now - datetime.fromisoformat(job["updated_at"])).total_seconds()
-        if age < stall_after_s:
+        why = _why_resend(ctx, job, stall_after_s)
+        if why is None:
             continue
         step = int(job["steps_done"])
         stage = job["stage"] or job["stages"][0]
-        ctx.jobs.update(job_id)  # touch: at most one re-send per stall period
+        ctx.jobs.update(job_id)  # touch: at most one stall re-send per stall period
         ctx.queue.send_step(stage, job_id, step)
         ctx.jobs.raise_counter(job_id, "enqueued_step", step)
-        log.warning("job %s: no progress for %.0f s; step %s sent again", job_id, age, step)
+        log.warning("job %s: %s; step %s sent again", job_id, why, step)
         resent.append(job_id)
     return resent
 

@@ -12,16 +12,18 @@ from fastapi import Path as PathParam
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
 
+from service import quotas
 from service.datasets_store import DatasetStore, UploadStore
 from service.deps import (
     CurrentOwner,
     DatasetStoreDep,
+    IngesterDep,
     JobStoreDep,
     SettingsDep,
     StorageDep,
     UploadStoreDep,
 )
-from service.ingest import IngestError, ingest_archive
+from service.ingest import Ingester, ingest_upload
 from service.jobs_store import ACTIVE_STATES
 from service.models import (
     ID_PATTERN,
@@ -33,6 +35,7 @@ from service.models import (
 )
 from service.settings import Settings
 from service.storage import Storage, sha256_file
+from service.upload_lock import upload_lock
 
 router = APIRouter(prefix="/v1/datasets", tags=["datasets"])
 
@@ -53,6 +56,8 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
     404: {"model": Message},
     409: {"model": Message},
     413: {"model": Message},
+    422: {"model": Message},
+    429: {"model": Message, "description": "Quota or ingest capacity reached"},
 }
 
 
@@ -117,29 +122,36 @@ async def _ingest(
     settings: Settings,
     storage: Storage,
     datasets: DatasetStore,
+    ingester: Ingester,
 ) -> DatasetPublic:
-    try:
-        record = await run_in_threadpool(
-            ingest_archive,
-            archive=archive,
-            owner=owner,
-            name=name,
-            sha256=sha256,
-            size=size,
-            settings=settings,
-            storage=storage,
-            datasets=datasets,
-        )
-    except IngestError as exc:
-        raise HTTPException(exc.status, exc.message) from exc
+    record = await run_in_threadpool(
+        ingest_upload,
+        upload=archive,
+        owner=owner,
+        name=name,
+        sha256=sha256,
+        size=size,
+        settings=settings,
+        storage=storage,
+        datasets=datasets,
+        validator=ingester.validator,
+    )
     return _public_dataset(record)
+
+
+def _busy(settings: Settings) -> HTTPException:
+    return HTTPException(
+        status.HTTP_429_TOO_MANY_REQUESTS,
+        f"{settings.max_concurrent_ingests} uploads are being unpacked and validated; retry",
+        headers={"Retry-After": "10"},
+    )
 
 
 @router.post(
     "",
     status_code=status.HTTP_201_CREATED,
     response_model=DatasetPublic,
-    responses={**_ERRORS, 422: {"model": Message}},
+    responses=_ERRORS,
     openapi_extra=_ARCHIVE_BODY,
     summary="Upload a dataset archive in one streamed request",
 )
@@ -149,6 +161,8 @@ async def upload_dataset(
     settings: SettingsDep,
     storage: StorageDep,
     datasets: DatasetStoreDep,
+    uploads: UploadStoreDep,
+    ingester: IngesterDep,
     name: NameQuery = "dataset",
 ) -> DatasetPublic:
     declared = _declared_length(request)
@@ -157,6 +171,8 @@ async def upload_dataset(
             status.HTTP_413_REQUEST_ENTITY_TOO_LARGE,
             f"archive of {declared} bytes exceeds the limit of {settings.max_upload_bytes} bytes",
         )
+    quotas.check_new_dataset(owner, settings, datasets)
+    quotas.check_bytes(owner, declared or 0, settings, datasets, uploads)
     archive = storage.temp_path("upload")
     try:
         size, sha256 = await _receive_to(
@@ -173,16 +189,21 @@ async def upload_dataset(
         raise HTTPException(
             status.HTTP_422_UNPROCESSABLE_CONTENT, "empty body: send the archive bytes"
         )
-    return await _ingest(
-        archive,
-        owner=owner,
-        name=name,
-        sha256=sha256,
-        size=size,
-        settings=settings,
-        storage=storage,
-        datasets=datasets,
-    )
+    with ingester.slots.take() as got:
+        if not got:
+            archive.unlink(missing_ok=True)
+            raise _busy(settings)
+        return await _ingest(
+            archive,
+            owner=owner,
+            name=name,
+            sha256=sha256,
+            size=size,
+            settings=settings,
+            storage=storage,
+            datasets=datasets,
+            ingester=ingester,
+        )
 
 
 # --- resumable uploads: init, parts at an offset, commit ----------------------------------
@@ -216,6 +237,7 @@ def create_upload(
     owner: CurrentOwner,
     settings: SettingsDep,
     storage: StorageDep,
+    datasets: DatasetStoreDep,
     uploads: UploadStoreDep,
 ) -> UploadPublic:
     if body.size > settings.max_upload_bytes:
@@ -223,6 +245,7 @@ def create_upload(
             status.HTTP_413_REQUEST_ENTITY_TOO_LARGE,
             f"archive of {body.size} bytes exceeds the limit of {settings.max_upload_bytes} bytes",
         )
+    quotas.check_new_upload(owner, body.size, settings, datasets, uploads)
     # Parts of uploads abandoned longer than their record lives are of no use to anyone.
     storage.sweep("uploads", max_age_s=settings.upload_ttl_s)
     record = uploads.create(owner=owner, name=body.name, size=body.size, sha256=body.sha256)
@@ -270,11 +293,7 @@ async def upload_part(
         raise HTTPException(
             status.HTTP_409_CONFLICT, f"upload already committed as {record['dataset_id']}"
         )
-    if not uploads.try_lock(upload_id):
-        raise HTTPException(
-            status.HTTP_409_CONFLICT, "another part of this upload is being received; retry"
-        )
-    try:
+    async with upload_lock(uploads, upload_id, settings.upload_lock_ttl_s):
         current = _offset(storage, upload_id)
         if offset != current:
             raise HTTPException(
@@ -289,20 +308,29 @@ async def upload_part(
                 f"part of {declared} bytes exceeds what is allowed here ({limit} bytes: the part "
                 f"limit or the rest of the declared size)",
             )
+        if declared == 0:
+            raise HTTPException(
+                status.HTTP_422_UNPROCESSABLE_CONTENT, "empty part: send the next bytes"
+            )
         # On a broken connection what arrived stays; the client asks the offset and resumes.
+        written = 0
         with contextlib.suppress(ClientDisconnect):
-            await _receive_to(request, storage.upload_path(upload_id), limit=limit, append=True)
-        uploads.touch(upload_id)
+            written, _ = await _receive_to(
+                request, storage.upload_path(upload_id), limit=limit, append=True
+            )
+        if written == 0 and declared is None:
+            raise HTTPException(
+                status.HTTP_422_UNPROCESSABLE_CONTENT, "empty part: send the next bytes"
+            )
+        uploads.touch(upload_id, owner)
         return _public_upload(record, _offset(storage, upload_id), settings)
-    finally:
-        uploads.unlock(upload_id)
 
 
 @router.post(
     "/uploads/{upload_id}/commit",
     status_code=status.HTTP_201_CREATED,
     response_model=DatasetPublic,
-    responses={**_ERRORS, 422: {"model": Message}},
+    responses=_ERRORS,
     summary="Finish a resumable upload: check, unpack, validate and register the dataset",
 )
 async def commit_upload(
@@ -312,14 +340,11 @@ async def commit_upload(
     storage: StorageDep,
     uploads: UploadStoreDep,
     datasets: DatasetStoreDep,
+    ingester: IngesterDep,
 ) -> DatasetPublic:
     record = _owned_upload(uploads, upload_id, owner)
     # Held through unpacking and validation, so a retried commit waits rather than racing.
-    if not uploads.try_lock(upload_id, ttl_s=3 * 3600):
-        raise HTTPException(
-            status.HTTP_409_CONFLICT, "this upload is busy (a part arriving or a commit running)"
-        )
-    try:
+    async with upload_lock(uploads, upload_id, settings.upload_lock_ttl_s):
         if record.get("dataset_id"):
             # A retried commit (the answer to the first was lost): same dataset again.
             return _public_dataset(_owned_dataset(datasets, record["dataset_id"], owner))
@@ -330,35 +355,38 @@ async def commit_upload(
                 status.HTTP_409_CONFLICT,
                 f"upload incomplete: {received} of {record['size']} bytes received",
             )
-        sha256 = await run_in_threadpool(sha256_file, path)
-        if record["sha256"] is not None and sha256 != record["sha256"]:
-            storage.remove(path)
-            uploads.delete(upload_id)
-            raise HTTPException(
-                status.HTTP_422_UNPROCESSABLE_CONTENT,
-                f"checksum mismatch: received sha256 {sha256}, declared {record['sha256']}; "
-                "the upload was discarded, start again",
-            )
-        archive = storage.temp_path("upload")
-        path.rename(archive)
-        try:
-            dataset = await _ingest(
-                archive,
-                owner=owner,
-                name=record["name"],
-                sha256=sha256,
-                size=received,
-                settings=settings,
-                storage=storage,
-                datasets=datasets,
-            )
-        except HTTPException:
-            uploads.delete(upload_id)
-            raise
-        uploads.mark_committed(upload_id, dataset.id)
+        quotas.check_new_dataset(owner, settings, datasets)
+        with ingester.slots.take() as got:
+            if not got:
+                raise _busy(settings)  # the upload stays: commit again later
+            sha256 = await run_in_threadpool(sha256_file, path)
+            if record["sha256"] is not None and sha256 != record["sha256"]:
+                storage.remove(path)
+                uploads.delete(upload_id, owner)
+                raise HTTPException(
+                    status.HTTP_422_UNPROCESSABLE_CONTENT,
+                    f"checksum mismatch: received sha256 {sha256}, declared {record['sha256']}; "
+                    "the upload was discarded, start again",
+                )
+            archive = storage.temp_path("upload")
+            path.rename(archive)
+            try:
+                dataset = await _ingest(
+                    archive,
+                    owner=owner,
+                    name=record["name"],
+                    sha256=sha256,
+                    size=received,
+                    settings=settings,
+                    storage=storage,
+                    datasets=datasets,
+                    ingester=ingester,
+                )
+            except Exception:
+                uploads.delete(upload_id, owner)  # refused or failed: the bytes are gone
+                raise
+        uploads.mark_committed(upload_id, owner, dataset.id)
         return dataset
-    finally:
-        uploads.unlock(upload_id)
 
 
 @router.delete(
@@ -372,7 +400,7 @@ def delete_upload(
 ) -> Response:
     _owned_upload(uploads, upload_id, owner)
     storage.remove(storage.upload_path(upload_id))
-    uploads.delete(upload_id)
+    uploads.delete(upload_id, owner)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 

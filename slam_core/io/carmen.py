@@ -16,6 +16,7 @@ Readings at or beyond the maximum range mean no return.
 from __future__ import annotations
 
 import gzip
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -86,20 +87,30 @@ def _open_text(path: Path) -> list[str]:
         raise DatasetError(f"not a text log (byte {exc.start})", file=path) from exc
 
 
+SNIFF_BYTES = 64 << 10
+
+
+def _head_text(path: Path) -> str:
+    """The first ``SNIFF_BYTES`` of the (decompressed) file, cut at its last full line."""
+    with path.open("rb") as handle:
+        gzipped = handle.read(2) == b"\x1f\x8b"
+    with gzip.open(path, "rb") if gzipped else path.open("rb") as raw:
+        head = raw.read(SNIFF_BYTES)
+    if len(head) == SNIFF_BYTES:
+        head = head[: head.rfind(b"\n") + 1]
+    return head.decode("utf-8", errors="replace")
+
+
 def is_carmen_log(path: Path) -> bool:
-    """Whether a file looks like a CARMEN log (first message line is a known type)."""
+    """Whether a file looks like a CARMEN log (first message line is a known type).
+
+    Reads a bounded head only, so a huge file with no newline costs no memory.
+    """
     if not path.is_file():
         return False
     try:
-        with path.open("rb") as handle:
-            head = handle.read(2)
-        if head == b"\x1f\x8b":
-            with gzip.open(path, "rt", errors="replace") as g:
-                lines = [g.readline() for _ in range(50)]
-        else:
-            with path.open("rt", errors="replace") as t:
-                lines = [t.readline() for _ in range(50)]
-    except (OSError, EOFError):
+        lines = _head_text(path).splitlines()[:50]
+    except (OSError, EOFError, zlib.error):
         return False
     kinds = {"FLASER", "ROBOTLASER1", "ODOM", "PARAM", "RAWLASER1", "SYNC", "NEFF", "TRUEPOS"}
     words = [line.split()[0] for line in lines if line.strip() and not line.startswith("#")]

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 
 from slam_core.calibration import Calibration
-from slam_core.errors import DatasetError
-from slam_core.io.archive import dataset_root, extract_archive, is_archive
+from slam_core.errors import ArchiveError, DatasetError
+from slam_core.io.archive import ARCHIVE_KINDS, is_archive, sniff_format, unpack_archive
 from slam_core.io.carmen import CarmenLog, is_carmen_log, read_carmen
 from slam_core.io.paramfiles import read_calibration
 from slam_core.io.sensors import check_finite, check_timestamps, read_csv_columns
@@ -172,7 +172,25 @@ def _extracted_copy(archive: Path) -> Path:
     """Unpack an archive into a temporary folder removed at interpreter exit."""
     tmp = Path(tempfile.mkdtemp(prefix="slam-dataset-"))
     atexit.register(shutil.rmtree, tmp, True)
-    return dataset_root(extract_archive(archive, tmp / "data"))
+    return unpack_archive(archive, tmp / "data")
+
+
+def stage_upload(upload: Path, dest: Path, *, max_bytes: int, max_files: int) -> tuple[str, Path]:
+    """Turn an uploaded file into a dataset folder under the new folder ``dest``.
+
+    Returns the format (``zip``, ``tar.gz``, ``tar`` or ``carmen``) and the dataset root,
+    which :func:`open_dataset` reads. An archive is unpacked; a CARMEN log (plain or gzip)
+    is moved into ``dest`` as its only file (a folder holding one log is a CARMEN dataset).
+    """
+    kind = sniff_format(upload)
+    if kind in ARCHIVE_KINDS:
+        return kind, unpack_archive(upload, dest, max_bytes=max_bytes, max_files=max_files)
+    if is_carmen_log(upload):
+        dest.mkdir(parents=True)
+        suffix = ".log.gz" if kind == "gzip" else ".log"
+        shutil.move(upload, dest / f"carmen{suffix}")
+        return "carmen", dest
+    raise ArchiveError("not a zip or tar.gz archive, nor a CARMEN log (unknown file signature)")
 
 
 def dataset_from_carmen(log: CarmenLog) -> Dataset:

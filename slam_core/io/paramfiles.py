@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -112,6 +114,8 @@ def _positive(value: float, key: str, file: str | Path, entries: dict[str, KeyVa
 def _read_text(path: Path) -> str:
     if not path.is_file():
         raise DatasetError("missing parameter file", file=path)
+    if path.stat().st_size > MAX_PARAM_FILE_BYTES:
+        raise DatasetError(f"larger than {MAX_PARAM_FILE_BYTES} bytes", file=path)
     try:
         text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError as exc:
@@ -177,51 +181,120 @@ def parse_extrinsic(text: str, file: str | Path) -> Extrinsic:
     return Extrinsic(rotation=rotation, translation=translation)
 
 
-def parse_camera(text: str, file: str | Path) -> CameraModel:
-    """An OpenCV FileStorage YAML camera file (image size and the four matrices)."""
-    import cv2
+MAX_PARAM_FILE_BYTES = 1 << 20
+# The largest matrix a camera file holds is the 3 x 4 projection (distortion: up to 14).
+MAX_CAMERA_MATRIX_CELLS = 64
 
-    try:
-        storage = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
-    except Exception as exc:  # cv2 wraps its parse errors in SystemError
-        cause = exc.__cause__ if exc.__cause__ is not None else exc
-        match = re.search(r"\((\d+)\): (.*)", str(cause))
-        line = int(match.group(1)) if match else None
-        reason = match.group(2).strip() if match else str(cause).strip()
-        raise DatasetError(f"not valid OpenCV YAML: {reason}", file=file, line=line) from exc
 
-    def scalar(key: str) -> float:
-        node = storage.getNode(key)
-        if node.empty() or not node.isReal() and not node.isInt():
-            raise DatasetError(f"missing or non-numeric key '{key}'", file=file)
-        return float(node.real())
+def _opencv_reason(exc: Exception) -> tuple[int | None, str]:
+    """The YAML line (when OpenCV names one) and a one-line reason without source paths."""
+    cause = str(exc.__cause__ if exc.__cause__ is not None else exc)
+    match = re.search(r"\((\d+)\): (.*)", cause)
+    line = int(match.group(1)) if match else None
+    first = match.group(2) if match else (cause.strip().splitlines() or [""])[0]
+    # cv2.error: "OpenCV(v) path:line: error: (-215:Assertion failed) what in function f"
+    opencv = re.search(r"error: \(([^)]*)\) (.*?)(?: in function .*)?$", first)
+    if opencv:
+        first = f"{opencv.group(2)} ({opencv.group(1)})"
+    return line, first.strip()[:200] or type(exc).__name__
 
-    def matrix(key: str, shape: tuple[int, int] | None) -> np.ndarray:
-        node = storage.getNode(key)
-        value = None if node.empty() else node.mat()
-        if value is None:
-            raise DatasetError(f"missing matrix '{key}'", file=file)
-        value = np.asarray(value, dtype=np.float64)
-        if shape is not None and value.shape != shape:
-            raise DatasetError(f"'{key}' has shape {value.shape}, expected {shape}", file=file)
-        if not np.all(np.isfinite(value)):
-            raise DatasetError(f"'{key}' holds NaN or inf", file=file)
+
+class _CameraFile:
+    """``cv2.FileStorage`` behind one guard: whatever OpenCV raises on a malformed file
+    (``cv2.error``, ``SystemError``, an allocation failure) becomes a DatasetError naming
+    the file and the key, and matrix sizes are checked before OpenCV allocates them.
+    """
+
+    def __init__(self, text: str, file: str | Path) -> None:
+        import cv2
+
+        self.file = file
+        with self._guard(None):
+            self.storage = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
+
+    @contextmanager
+    def _guard(self, key: str | None) -> Iterator[None]:
+        try:
+            yield
+        except DatasetError:
+            raise
+        except Exception as exc:  # OpenCV's error types differ by build and call
+            line, reason = _opencv_reason(exc)
+            if key is None:
+                raise DatasetError(
+                    f"not valid OpenCV YAML: {reason}", file=self.file, line=line
+                ) from exc
+            raise DatasetError(
+                f"cannot read key '{key}': {reason}", file=self.file, field=key
+            ) from exc
+
+    def scalar(self, key: str) -> float:
+        with self._guard(key):
+            node = self.storage.getNode(key)
+            if node.empty() or not node.isReal() and not node.isInt():
+                raise DatasetError(f"missing or non-numeric key '{key}'", file=self.file, field=key)
+            value = float(node.real())
+        if not math.isfinite(value):
+            raise DatasetError(f"'{key}' is not finite", file=self.file, field=key)
         return value
 
-    width, height = int(scalar("image_width")), int(scalar("image_height"))
-    if width <= 0 or height <= 0:
-        raise DatasetError(f"image size {width} x {height} is not positive", file=file)
-    name_node = storage.getNode("camera_name")
-    model_node = storage.getNode("distortion_model")
+    def text(self, key: str, default: str) -> str:
+        with self._guard(key):
+            node = self.storage.getNode(key)
+            if node.empty():
+                return default
+            if not node.isString():
+                raise DatasetError(f"'{key}' is not a string", file=self.file, field=key)
+            return str(node.string())
+
+    def matrix(self, key: str, shape: tuple[int, int] | None) -> np.ndarray:
+        with self._guard(key):
+            node = self.storage.getNode(key)
+            if node.empty() or not node.isMap():
+                raise DatasetError(f"missing matrix '{key}'", file=self.file, field=key)
+            rows, cols = node.getNode("rows"), node.getNode("cols")
+            if not (rows.isInt() and cols.isInt()):
+                raise DatasetError(
+                    f"'{key}' has no integer rows and cols", file=self.file, field=key
+                )
+            n_rows, n_cols = int(rows.real()), int(cols.real())
+            if not (n_rows > 0 and n_cols > 0 and n_rows * n_cols <= MAX_CAMERA_MATRIX_CELLS):
+                raise DatasetError(
+                    f"'{key}' declares {n_rows} x {n_cols} cells; a camera matrix has at most "
+                    f"{MAX_CAMERA_MATRIX_CELLS}",
+                    file=self.file,
+                    field=key,
+                )
+            value = node.mat()
+        if value is None:
+            raise DatasetError(f"missing matrix '{key}'", file=self.file, field=key)
+        value = np.asarray(value, dtype=np.float64)
+        if shape is not None and value.shape != shape:
+            raise DatasetError(
+                f"'{key}' has shape {value.shape}, expected {shape}", file=self.file, field=key
+            )
+        if not np.all(np.isfinite(value)):
+            raise DatasetError(f"'{key}' holds NaN or inf", file=self.file, field=key)
+        return value
+
+
+def parse_camera(text: str, file: str | Path) -> CameraModel:
+    """An OpenCV FileStorage YAML camera file (image size and the four matrices)."""
+    camera = _CameraFile(text, file)
+    width, height = camera.scalar("image_width"), camera.scalar("image_height")
+    if not (0 < width <= 100_000 and 0 < height <= 100_000) or width % 1 or height % 1:
+        raise DatasetError(
+            f"image size {width:g} x {height:g} is not a positive whole size", file=file
+        )
     return CameraModel(
-        width=width,
-        height=height,
-        camera_matrix=matrix("camera_matrix", (3, 3)),
-        distortion=matrix("distortion_coefficients", None).ravel(),
-        rectification=matrix("rectification_matrix", (3, 3)),
-        projection=matrix("projection_matrix", (3, 4)),
-        name=name_node.string() if not name_node.empty() else "",
-        distortion_model=model_node.string() if not model_node.empty() else "plumb_bob",
+        width=int(width),
+        height=int(height),
+        camera_matrix=camera.matrix("camera_matrix", (3, 3)),
+        distortion=camera.matrix("distortion_coefficients", None).ravel(),
+        rectification=camera.matrix("rectification_matrix", (3, 3)),
+        projection=camera.matrix("projection_matrix", (3, 4)),
+        name=camera.text("camera_name", ""),
+        distortion_model=camera.text("distortion_model", "plumb_bob"),
     )
 
 

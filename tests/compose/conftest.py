@@ -43,11 +43,8 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
         SLAM_API_KEYS=API_KEY,
         SLAM_CHUNK_SCANS=str(CHUNK_SCANS),
         COMPOSE_PROJECT_NAME=PROJECT,
-        # Short recovery times so a killed worker's chunk comes back within seconds.
-        SLAM_VISIBILITY_TIMEOUT_S="20",
-        SLAM_STALL_AFTER_S="30",
-        SLAM_SWEEP_INTERVAL_S="5",
-        SLAM_LOCK_TTL_S="9",
+        # Recovery settings are the shipped defaults: a killed worker's job must come back
+        # within a minute with them (no shortened timeouts here).
     )
     url = f"http://127.0.0.1:{port}"
     stack = Stack(env=env, url=url, client=SlamClient(url, API_KEY))

@@ -78,8 +78,16 @@ def test_worker_sigkill_mid_job(
     job_id = _new_job(stack, dataset)
     _wait_for(stack, job_id, lambda j: j["chunks_done"] >= 2)
     stack.compose("kill", "-s", "SIGKILL", "worker")
-    assert stack.client.job(job_id)["state"] in ("running", "queued")
+    killed_at = time.monotonic()
+    before = stack.client.job(job_id)
+    assert before["state"] in ("running", "queued")
     stack.compose("up", "-d", "--wait", "worker")
+    # Shipped defaults: the new worker's sweeper re-sends the step once the dead holder's
+    # lock expires, long before the 600 s visibility timeout.
+    _wait_for(stack, job_id, lambda j: j["chunks_done"] > before["chunks_done"], timeout=90)
+    resumed_s = time.monotonic() - killed_at
+    print(f"compose: killed worker's job resumed {resumed_s:.1f} s after SIGKILL")
+    assert resumed_s < 60, f"job resumed {resumed_s:.0f} s after the kill"
     _wait_for(stack, job_id, lambda j: j["state"] == "succeeded")
     _assert_identical(stack, job_id, tmp_path, reference)
     _assert_each_step_once(stack, job_id)

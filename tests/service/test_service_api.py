@@ -406,10 +406,10 @@ def test_bad_parameters_are_422_with_field_and_reason(
         headers=_auth(),
     )
     assert response.status_code == 422, response.text
-    errors = response.json()["detail"]
-    text = json.dumps(errors)
-    assert field in text
-    assert all(e["msg"] for e in errors)
+    body = response.json()
+    assert isinstance(body["detail"], str) and field in body["detail"]
+    assert all(e["msg"] for e in body["errors"])
+    assert any(field in e["loc"] + e["msg"] for e in body["errors"])
 
 
 def test_unknown_top_level_field_and_bad_chunk_size_are_422(

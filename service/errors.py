@@ -1,0 +1,255 @@
+"""How every failure becomes an HTTP answer: one body shape ``{"detail": str}``, no traceback.
+
+- core errors (``slam_core.errors``): 422 with the core's message (file, line, field);
+- request validation: 422 naming each field and reason, never echoing the input;
+- JSON bodies are parsed strictly first (:class:`StrictJsonMiddleware`): non-finite numbers,
+  lone surrogates, over-long numbers and invalid UTF-8 are refused before anything could
+  echo them;
+- Redis unreachable: 503 with ``Retry-After``;
+- anything else: 500 with a request id, logged once with its traceback
+  (:class:`CatchAllMiddleware`), and the connection stays usable.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import secrets
+from typing import Any
+
+import redis
+from fastapi import FastAPI, Request, status
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from service.storage import StorageError
+from slam_core.errors import ArchiveError, DatasetError, ParameterError, SlamError
+
+log = logging.getLogger("service.errors")
+
+REQUEST_ID_HEADER = "x-request-id"
+MAX_JSON_BODY = 1 << 20
+REDIS_RETRY_AFTER_S = 5
+
+
+def _core_detail(exc: SlamError) -> str:
+    if isinstance(exc, ArchiveError):
+        return f"invalid archive: {exc}"
+    if isinstance(exc, DatasetError):
+        return f"invalid dataset: {exc}"
+    if isinstance(exc, ParameterError):
+        return f"invalid parameters: {exc}"
+    return f"invalid request: {exc}"
+
+
+def _field_errors(exc: RequestValidationError) -> list[dict[str, Any]]:
+    out = []
+    for error in exc.errors():
+        loc = [str(p) for p in error.get("loc", ())]
+        if loc and loc[0] in ("body", "query", "path", "header"):
+            loc = loc[1:] or loc
+        out.append({"loc": ".".join(loc), "msg": str(error.get("msg", "")), "type": error["type"]})
+    return out
+
+
+def validation_detail(exc: RequestValidationError) -> dict[str, Any]:
+    errors = _field_errors(exc)
+    text = "; ".join(f"{e['loc']}: {e['msg']}" if e["loc"] else e["msg"] for e in errors)
+    return {"detail": text or "invalid request", "errors": errors}
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    """Register the handlers and the two middlewares (call once, in ``create_app``)."""
+
+    @app.exception_handler(SlamError)
+    async def _core_error(request: Request, exc: SlamError) -> JSONResponse:
+        return JSONResponse(
+            {"detail": _core_detail(exc)}, status_code=status.HTTP_422_UNPROCESSABLE_CONTENT
+        )
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        return JSONResponse(
+            validation_detail(exc), status_code=status.HTTP_422_UNPROCESSABLE_CONTENT
+        )
+
+    @app.exception_handler(StorageError)
+    async def _storage_error(request: Request, exc: StorageError) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=status.HTTP_400_BAD_REQUEST)
+
+    async def _redis_down(request: Request, exc: Exception) -> JSONResponse:
+        return JSONResponse(
+            {"detail": "job database unreachable, retry shortly"},
+            status_code=status.HTTP_503_SERVICE_UNAVAILABLE,
+            headers={"Retry-After": str(REDIS_RETRY_AFTER_S)},
+        )
+
+    app.add_exception_handler(redis.ConnectionError, _redis_down)
+    app.add_exception_handler(redis.TimeoutError, _redis_down)
+    app.add_middleware(StrictJsonMiddleware)
+    app.add_middleware(CatchAllMiddleware)
+
+
+# --- strict JSON bodies --------------------------------------------------------------------
+class _BadJson(ValueError):
+    pass
+
+
+def _refuse_constant(name: str) -> float:
+    raise _BadJson(f"{name} is not a number JSON allows")
+
+
+def _finite_float(text: str) -> float:
+    if len(text) > 64:
+        raise _BadJson("a number longer than 64 characters")
+    value = float(text)
+    if not math.isfinite(value):
+        raise _BadJson(f"number {text[:40]} is out of range")
+    return value
+
+
+def _bounded_int(text: str) -> int:
+    if len(text) > 64:
+        raise _BadJson("an integer longer than 64 digits")
+    return int(text)
+
+
+def _check_strings(value: object) -> None:
+    """Refuse lone surrogates anywhere (they cannot be encoded as UTF-8, so not echoed)."""
+    stack = [value]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, str):
+            try:
+                item.encode("utf-8")
+            except UnicodeEncodeError:
+                raise _BadJson("a string holds a lone surrogate (\\ud800-\\udfff)") from None
+        elif isinstance(item, dict):
+            stack.extend(item.keys())
+            stack.extend(item.values())
+        elif isinstance(item, list):
+            stack.extend(item)
+
+
+def strict_json_problem(body: bytes) -> str | None:
+    """Why ``body`` is not strict JSON, or None when it is."""
+    try:
+        text = body.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        return f"body is not UTF-8 (byte {exc.start})"
+    try:
+        value = json.loads(
+            text,
+            parse_constant=_refuse_constant,
+            parse_float=_finite_float,
+            parse_int=_bounded_int,
+        )
+        _check_strings(value)
+    except _BadJson as exc:
+        return f"invalid JSON body: {exc}"
+    except json.JSONDecodeError as exc:
+        return f"invalid JSON body: {exc.msg} at line {exc.lineno} column {exc.colno}"
+    except RecursionError:
+        return "invalid JSON body: nested too deeply"
+    return None
+
+
+class StrictJsonMiddleware:
+    """Buffer JSON request bodies (at most 1 MiB) and refuse what is not strict JSON."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or not _is_json(scope):
+            await self.app(scope, receive, send)
+            return
+        chunks: list[bytes] = []
+        size = 0
+        more = True
+        while more:
+            message = await receive()
+            if message["type"] == "http.disconnect":
+                return
+            chunk = message.get("body", b"")
+            size += len(chunk)
+            if size > MAX_JSON_BODY:
+                await _answer(scope, receive, send, 413, f"JSON body over {MAX_JSON_BODY} bytes")
+                return
+            chunks.append(chunk)
+            more = message.get("more_body", False)
+        body = b"".join(chunks)
+        problem = strict_json_problem(body) if body.strip() else None
+        if problem is not None:
+            await _answer(scope, receive, send, 422, problem)
+            return
+        replayed = False
+
+        async def replay() -> Message:
+            nonlocal replayed
+            if replayed:
+                return await receive()
+            replayed = True
+            return {"type": "http.request", "body": body, "more_body": False}
+
+        await self.app(scope, replay, send)
+
+
+def _is_json(scope: Scope) -> bool:
+    for key, value in scope.get("headers", []):
+        if key == b"content-type":
+            return b"json" in value.lower()
+    return False
+
+
+async def _answer(scope: Scope, receive: Receive, send: Send, code: int, detail: str) -> None:
+    await JSONResponse({"detail": detail}, status_code=code)(scope, receive, send)
+
+
+# --- the last resort -----------------------------------------------------------------------
+def request_id_of(scope: Scope) -> str:
+    """The request id set by an outer middleware or the client, else a new one."""
+    state = scope.get("state") or {}
+    if isinstance(state.get("request_id"), str):
+        return str(state["request_id"])
+    for key, value in scope.get("headers", []):
+        if key == REQUEST_ID_HEADER.encode() and 0 < len(value) <= 128 and value.isascii():
+            return value.decode()
+    return secrets.token_hex(8)
+
+
+class CatchAllMiddleware:
+    """Any exception no handler took becomes a 500 naming a request id; logged once."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = False
+
+        async def tracking_send(message: Message) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, receive, tracking_send)
+        except Exception:
+            request_id = request_id_of(scope)
+            log.exception(
+                "request %s %s failed (request id %s)", scope["method"], scope["path"], request_id
+            )
+            if started:
+                raise  # nothing sensible can be sent any more; the server closes it
+            response = JSONResponse(
+                {"detail": f"internal error (request id {request_id})"},
+                status_code=500,
+                headers={"X-Request-ID": request_id},
+            )
+            await response(scope, receive, tracking_send)
