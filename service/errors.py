@@ -15,13 +15,17 @@ from __future__ import annotations
 import json
 import logging
 import math
+import re
 import secrets
+from http import HTTPStatus
 from typing import Any
 
 import redis
 from fastapi import FastAPI, Request, status
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
+from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.storage import StorageError
@@ -86,10 +90,39 @@ def install_error_handlers(app: FastAPI) -> None:
             headers={"Retry-After": str(REDIS_RETRY_AFTER_S)},
         )
 
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException) -> Response:
+        if exc.status_code == status.HTTP_405_METHOD_NOT_ALLOWED:
+            # Starlette names the methods of the first route matching the path only.
+            allowed = _methods_at(request)
+            headers = {**(exc.headers or {}), "Allow": ", ".join(sorted(allowed))}
+            return JSONResponse(
+                {
+                    "detail": f"method {request.method} not allowed here; "
+                    f"allowed: {', '.join(sorted(allowed))}"
+                },
+                status_code=405,
+                headers=headers,
+            )
+        return await http_exception_handler(request, exc)
+
     app.add_exception_handler(redis.ConnectionError, _redis_down)
     app.add_exception_handler(redis.TimeoutError, _redis_down)
     app.add_middleware(StrictJsonMiddleware)
     app.add_middleware(CatchAllMiddleware)
+
+
+def _methods_at(request: Request) -> set[str]:
+    """Methods the OpenAPI document lists for the request's path (what ``Allow`` says)."""
+    methods: set[str] = set()
+    for template, operations in request.app.openapi().get("paths", {}).items():
+        pattern = re.sub(r"\\\{[^}]*\\\}", "[^/]+", re.escape(template))
+        if re.fullmatch(pattern, request.url.path):
+            methods |= {m.upper() for m in operations if m.upper() in _HTTP_METHODS}
+    return methods
+
+
+_HTTP_METHODS = {"GET", "PUT", "POST", "DELETE", "PATCH", "HEAD", "OPTIONS", "TRACE"}
 
 
 # --- strict JSON bodies --------------------------------------------------------------------
@@ -221,7 +254,12 @@ def request_id_of(scope: Scope) -> str:
 
 
 class CatchAllMiddleware:
-    """Any exception no handler took becomes a 500 naming a request id; logged once."""
+    """Any exception no handler took becomes a 500 naming a request id; logged once.
+
+    Also gives every error answer the one body shape: a plain-text error from a framework
+    part (e.g. a malformed Range header refused by ``FileResponse``) is rewritten as
+    ``{"detail": text}``.
+    """
 
     def __init__(self, app: ASGIApp) -> None:
         self.app = app
@@ -231,15 +269,39 @@ class CatchAllMiddleware:
             await self.app(scope, receive, send)
             return
         started = False
+        held: Message | None = None  # the start of a plain-text error, until its body
+        text = b""
 
-        async def tracking_send(message: Message) -> None:
-            nonlocal started
+        async def shaping_send(message: Message) -> None:
+            nonlocal started, held, text
             if message["type"] == "http.response.start":
                 started = True
+                if message["status"] >= 400 and not _is_json_response(message):
+                    held = message
+                    return
+            elif held is not None and message["type"] == "http.response.body":
+                text += message.get("body", b"")
+                if message.get("more_body", False):
+                    return
+                detail = text.decode("utf-8", "replace").strip() or _reason(held["status"])
+                body = json.dumps({"detail": detail}).encode()
+                headers = [
+                    (k, v)
+                    for k, v in held.get("headers", [])
+                    if k.lower() not in (b"content-type", b"content-length")
+                ]
+                headers += [
+                    (b"content-type", b"application/json"),
+                    (b"content-length", str(len(body)).encode()),
+                ]
+                await send({**held, "headers": headers})
+                await send({"type": "http.response.body", "body": body})
+                held = None
+                return
             await send(message)
 
         try:
-            await self.app(scope, receive, tracking_send)
+            await self.app(scope, receive, shaping_send)
         except Exception:
             request_id = request_id_of(scope)
             log.exception(
@@ -252,4 +314,18 @@ class CatchAllMiddleware:
                 status_code=500,
                 headers={"X-Request-ID": request_id},
             )
-            await response(scope, receive, tracking_send)
+            await response(scope, receive, send)
+
+
+def _is_json_response(message: Message) -> bool:
+    for key, value in message.get("headers", []):
+        if key.lower() == b"content-type":
+            return b"json" in value.lower()
+    return False
+
+
+def _reason(code: int) -> str:
+    try:
+        return HTTPStatus(code).phrase
+    except ValueError:
+        return f"HTTP {code}"

@@ -40,6 +40,7 @@ class Case:
     params: dict[str, str] | None = None
     allowed: frozenset[int] = ANY_4XX
     who: str = "alice"
+    raw: bool = False
 
 
 # --- the tiny dataset and its archives -----------------------------------------------------
