@@ -28,6 +28,7 @@ from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service.settings import Settings
 from service.storage import StorageError
 from slam_core.errors import ArchiveError, DatasetError, ParameterError, SlamError
 
@@ -64,8 +65,10 @@ def validation_detail(exc: RequestValidationError) -> dict[str, Any]:
     return {"detail": text or "invalid request", "errors": errors}
 
 
-def install_error_handlers(app: FastAPI) -> None:
-    """Register the handlers and the two middlewares (call once, in ``create_app``)."""
+def install_error_handlers(app: FastAPI, settings: Settings) -> None:
+    """Register the handlers and the two middlewares, and make the OpenAPI document say
+    what they answer (call once, in ``create_app``)."""
+    _describe_errors(app, settings)
 
     @app.exception_handler(SlamError)
     async def _core_error(request: Request, exc: SlamError) -> JSONResponse:
@@ -125,6 +128,38 @@ def _methods_at(request: Request) -> set[str]:
 _HTTP_METHODS = {"GET", "PUT", "POST", "DELETE", "PATCH", "HEAD", "OPTIONS", "TRACE"}
 
 
+def _describe_errors(app: FastAPI, settings: Settings) -> None:
+    """The OpenAPI document as served: every 422 is a ``Message`` (not FastAPI's list), and
+    limits that come from the settings are written into the request schemas."""
+    build = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        doc = build()
+        text = json.dumps(doc).replace(
+            '"#/components/schemas/HTTPValidationError"', '"#/components/schemas/Message"'
+        )
+        doc = json.loads(text)
+        schemas = doc.get("components", {}).get("schemas", {})
+        schemas.pop("HTTPValidationError", None)
+        schemas.pop("ValidationError", None)
+        limits = (
+            ("UploadCreate", "size", settings.max_upload_bytes),
+            ("JobCreate", "chunk_scans", settings.max_chunk_scans),
+        )
+        for model, field_name, maximum in limits:
+            prop = schemas.get(model, {}).get("properties", {}).get(field_name)
+            if prop is not None:
+                for variant in prop.get("anyOf", [prop]):
+                    if variant.get("type") == "integer":
+                        variant["maximum"] = maximum
+        app.openapi_schema = doc
+        return doc
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
+
 # --- strict JSON bodies --------------------------------------------------------------------
 class _BadJson(ValueError):
     pass
@@ -134,13 +169,13 @@ def _refuse_constant(name: str) -> float:
     raise _BadJson(f"{name} is not a number JSON allows")
 
 
-def _finite_float(text: str) -> float:
+def _finite_float(text: str) -> float | int:
     if len(text) > 64:
         raise _BadJson("a number longer than 64 characters")
     value = float(text)
     if not math.isfinite(value):
         raise _BadJson(f"number {text[:40]} is out of range")
-    return value
+    return int(value) if value.is_integer() else value
 
 
 def _bounded_int(text: str) -> int:
@@ -166,12 +201,16 @@ def _check_strings(value: object) -> None:
             stack.extend(item)
 
 
-def strict_json_problem(body: bytes) -> str | None:
-    """Why ``body`` is not strict JSON, or None when it is."""
+def strict_json(body: bytes) -> tuple[bytes | None, str | None]:
+    """``(canonical body, None)`` for strict JSON, else ``(None, why not)``.
+
+    The canonical body writes integral numbers as integers (``5.0`` -> ``5``): JSON has one
+    number type and JSON Schema calls 5.0 an integer, while the models are strict.
+    """
     try:
         text = body.decode("utf-8")
     except UnicodeDecodeError as exc:
-        return f"body is not UTF-8 (byte {exc.start})"
+        return None, f"body is not UTF-8 (byte {exc.start})"
     try:
         value = json.loads(
             text,
@@ -180,13 +219,13 @@ def strict_json_problem(body: bytes) -> str | None:
             parse_int=_bounded_int,
         )
         _check_strings(value)
+        return json.dumps(value, allow_nan=False).encode(), None
     except _BadJson as exc:
-        return f"invalid JSON body: {exc}"
+        return None, f"invalid JSON body: {exc}"
     except json.JSONDecodeError as exc:
-        return f"invalid JSON body: {exc.msg} at line {exc.lineno} column {exc.colno}"
+        return None, f"invalid JSON body: {exc.msg} at line {exc.lineno} column {exc.colno}"
     except RecursionError:
-        return "invalid JSON body: nested too deeply"
-    return None
+        return None, "invalid JSON body: nested too deeply"
 
 
 class StrictJsonMiddleware:
@@ -214,10 +253,14 @@ class StrictJsonMiddleware:
             chunks.append(chunk)
             more = message.get("more_body", False)
         body = b"".join(chunks)
-        problem = strict_json_problem(body) if body.strip() else None
-        if problem is not None:
-            await _answer(scope, receive, send, 422, problem)
-            return
+        if body.strip():
+            canonical, problem = strict_json(body)
+            if canonical is None:
+                await _answer(scope, receive, send, 422, str(problem))
+                return
+            body = canonical
+            headers = [(k, v) for k, v in scope["headers"] if k != b"content-length"]
+            scope = {**scope, "headers": [*headers, (b"content-length", b"%d" % len(body))]}
         replayed = False
 
         async def replay() -> Message:

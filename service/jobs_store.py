@@ -44,7 +44,14 @@ def now_iso() -> str:
     return datetime.now(UTC).isoformat(timespec="milliseconds")
 
 
-def redis_client(url: str, retries: int = 40) -> redis.Redis:
+def redis_client(
+    url: str,
+    retries: int = 40,
+    *,
+    socket_timeout: float = 10.0,
+    connect_timeout: float = 5.0,
+    backoff_cap: float = 2.0,
+) -> redis.Redis:
     """A client that rides out a Redis restart: it retries on connection errors.
 
     40 retries with backoff capped at 2 s wait about a minute (workers); the API uses
@@ -53,10 +60,10 @@ def redis_client(url: str, retries: int = 40) -> redis.Redis:
     return redis.Redis.from_url(
         url,
         decode_responses=True,
-        socket_timeout=10,
-        socket_connect_timeout=5,
+        socket_timeout=socket_timeout,
+        socket_connect_timeout=connect_timeout,
         health_check_interval=10,
-        retry=Retry(ExponentialBackoff(cap=2.0, base=0.05), retries=retries),
+        retry=Retry(ExponentialBackoff(cap=backoff_cap, base=0.05), retries=retries),
         retry_on_error=[redis.ConnectionError, redis.TimeoutError],
     )
 
@@ -67,15 +74,7 @@ def api_redis_client(url: str) -> redis.Redis:
     Connection refused comes back at once; an unreachable host costs the connect timeout.
     Two retries ride out a dropped connection (a restarted Redis) without a visible error.
     """
-    return redis.Redis.from_url(
-        url,
-        decode_responses=True,
-        socket_timeout=1.5,
-        socket_connect_timeout=0.5,
-        health_check_interval=10,
-        retry=Retry(ExponentialBackoff(cap=0.2, base=0.05), retries=2),
-        retry_on_error=[redis.ConnectionError, redis.TimeoutError],
-    )
+    return redis_client(url, 2, socket_timeout=1.5, connect_timeout=0.5, backoff_cap=0.2)
 
 
 def new_id(prefix: str) -> str:

@@ -79,7 +79,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.dependency_overrides[get_settings] = lambda: settings
     app.add_middleware(HeaderLimitMiddleware, max_bytes=settings.max_header_bytes)
 
-    install_error_handlers(app)
+    install_error_handlers(app, settings)
 
     app.include_router(health.router)
     app.include_router(datasets.router)

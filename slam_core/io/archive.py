@@ -94,7 +94,9 @@ def _guard(kind: str, name: str | None = None) -> Iterator[None]:
         if exc.errno in _HOST_ERRNOS:
             raise
         reason = exc.strerror or str(exc) or type(exc).__name__
-        raise ArchiveError(f"{where}: cannot be unpacked ({reason})", file=name) from exc
+        # errno None: a decoder's complaint (BadGzipFile, bz2), not the file system's.
+        what = "corrupt or truncated" if exc.errno is None else "cannot be unpacked"
+        raise ArchiveError(f"{where}: {what} ({reason})", file=name) from exc
     except _INPUT_ERRORS as exc:
         reason = str(exc) or type(exc).__name__
         raise ArchiveError(f"{where}: corrupt or truncated ({reason})", file=name) from exc

@@ -37,7 +37,13 @@ def _diagnose(path: Path, n_columns: int | None, integer_columns: set[int]) -> D
                 cell = cell.strip()
                 try:
                     if col in integer_columns:
-                        int(cell)
+                        if not -(2**63) <= int(cell) < 2**63:
+                            return DatasetError(
+                                f"'{cell[:40]}' is outside the int64 range",
+                                file=path,
+                                line=number,
+                                field=f"column {col}",
+                            )
                     else:
                         float(cell)
                 except ValueError:

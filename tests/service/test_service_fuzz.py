@@ -18,10 +18,16 @@ def test_openapi_schema_fuzzing_finds_no_server_error(api_url: str, tmp_path: Pa
     result = subprocess.run(
         [
             str(st),
+            "--config-file",
+            str(Path(__file__).with_name("schemathesis.toml")),
             "run",
             f"{api_url}/openapi.json",
+            # Every check: status codes, headers and bodies as documented, no server error.
             "--checks",
-            "not_a_server_error",
+            "all",
+            # Bounded for CI: the whole run stops after this many seconds.
+            "--max-time",
+            "120",
             # Its own key: whatever the fuzzer creates or deletes, other tenants never see.
             "-H",
             f"Authorization: Bearer {KEYS['fuzz']}",
