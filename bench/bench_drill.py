@@ -102,7 +102,11 @@ def _descendants(pid: int) -> list[int]:
     while todo:
         p = todo.pop()
         try:
-            children = Path(f"/proc/{p}/task/{p}/children").read_text().split()
+            children = [
+                c
+                for t in Path(f"/proc/{p}/task").iterdir()
+                for c in (t / "children").read_text().split()
+            ]
         except OSError:
             continue
         out += [int(c) for c in children]

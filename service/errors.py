@@ -116,13 +116,23 @@ def install_error_handlers(app: FastAPI, settings: Settings) -> None:
 
 
 def _methods_at(request: Request) -> set[str]:
-    """Methods the OpenAPI document lists for the request's path (what ``Allow`` says)."""
-    methods: set[str] = set()
+    """Methods the OpenAPI document lists for the request's path (what ``Allow`` says).
+
+    Of the path templates that match, the most specific (fewest parameters) wins, as in
+    routing: ``/v1/datasets/uploads`` is not ``/v1/datasets/{dataset_id}``.
+    """
+    best: tuple[int, set[str]] | None = None
     for template, operations in request.app.openapi().get("paths", {}).items():
         pattern = re.sub(r"\\\{[^}]*\\\}", "[^/]+", re.escape(template))
-        if re.fullmatch(pattern, request.url.path):
-            methods |= {m.upper() for m in operations if m.upper() in _HTTP_METHODS}
-    return methods
+        if not re.fullmatch(pattern, request.url.path):
+            continue
+        params = template.count("{")
+        methods = {m.upper() for m in operations if m.upper() in _HTTP_METHODS}
+        if best is None or params < best[0]:
+            best = (params, methods)
+        elif params == best[0]:
+            best[1].update(methods)
+    return best[1] if best is not None else set()
 
 
 _HTTP_METHODS = {"GET", "PUT", "POST", "DELETE", "PATCH", "HEAD", "OPTIONS", "TRACE"}

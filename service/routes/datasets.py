@@ -241,9 +241,11 @@ def create_upload(
     uploads: UploadStoreDep,
 ) -> UploadPublic:
     if body.size > settings.max_upload_bytes:
+        # A declared size, not a body: an invalid value (the schema states the maximum).
         raise HTTPException(
-            status.HTTP_413_REQUEST_ENTITY_TOO_LARGE,
-            f"archive of {body.size} bytes exceeds the limit of {settings.max_upload_bytes} bytes",
+            status.HTTP_422_UNPROCESSABLE_CONTENT,
+            f"size: archive of {body.size} bytes exceeds the limit of "
+            f"{settings.max_upload_bytes} bytes",
         )
     quotas.check_new_upload(owner, body.size, settings, datasets, uploads)
     # Parts of uploads abandoned longer than their record lives are of no use to anyone.

@@ -180,7 +180,14 @@ def list_artifacts(job_id: JobId, owner: CurrentOwner, jobs: JobStoreDep) -> Art
 )
 def get_artifact(
     job_id: JobId,
-    name: Annotated[str, PathParam(max_length=256, description="An artefact name.")],
+    name: Annotated[
+        str,
+        PathParam(
+            max_length=128,
+            pattern=r"^(?!.*\.\.)[A-Za-z0-9][A-Za-z0-9._-]{0,127}$",
+            description="An artefact name (as listed by .../artifacts).",
+        ),
+    ],
     owner: CurrentOwner,
     jobs: JobStoreDep,
     storage: StorageDep,

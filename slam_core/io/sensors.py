@@ -7,7 +7,9 @@ error names them exactly; the fast path never pays for that.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 import pyarrow as pa
@@ -15,11 +17,26 @@ import pyarrow.csv as pacsv
 
 from slam_core.errors import DatasetError
 
+# pyarrow reads in 1 MiB blocks and needs a whole line in a block; a longer line is not
+# a sensor row, and reading it whole would cost its size in memory.
+MAX_LINE_BYTES = 1 << 20
+
+
+def _lines(handle: BinaryIO, path: Path) -> Iterator[tuple[int, bytes]]:
+    number = 0
+    while raw := handle.readline(MAX_LINE_BYTES + 1):
+        number += 1
+        if len(raw) > MAX_LINE_BYTES:
+            raise DatasetError(
+                f"line is longer than {MAX_LINE_BYTES} bytes", file=path, line=number
+            )
+        yield number, raw
+
 
 def _diagnose(path: Path, n_columns: int | None, integer_columns: set[int]) -> DatasetError:
     """Locate the first malformed line of a CSV file pyarrow refused."""
     with path.open("rb") as handle:
-        for number, raw in enumerate(handle, start=1):
+        for number, raw in _lines(handle, path):
             try:
                 line = raw.decode("utf-8").strip()
             except UnicodeDecodeError:
@@ -75,7 +92,7 @@ def read_csv_columns(
         raise DatasetError("empty file", file=path)
     if n_columns is None:
         with path.open("rb") as handle:
-            first = handle.readline().strip()
+            first = next(_lines(handle, path), (1, b""))[1].strip()
         if not first:
             raise DatasetError("first line is empty", file=path, line=1)
         n_columns = first.count(b",") + 1

@@ -240,7 +240,7 @@ def test_upload_over_the_size_cap_is_413(api_url: str, storage_snapshot: None) -
     response = httpx.post(
         f"{api_url}/v1/datasets/uploads", json={"name": "big", "size": 200 << 20}, headers=_auth()
     )
-    _assert_refused(response, 413, "exceeds the limit")
+    _assert_refused(response, 422, "size", "exceeds the limit")
 
     def body() -> Iterator[bytes]:
         block = b"\0" * (1 << 20)
