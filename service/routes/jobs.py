@@ -184,7 +184,7 @@ def get_artifact(
         str,
         PathParam(
             max_length=128,
-            pattern=r"^(?!.*\.\.)[A-Za-z0-9][A-Za-z0-9._-]{0,127}$",
+            pattern=r"^[A-Za-z0-9](?:\.?[A-Za-z0-9_-])*\.?$",  # no ".."
             description="An artefact name (as listed by .../artifacts).",
         ),
     ],
