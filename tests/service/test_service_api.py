@@ -240,7 +240,7 @@ def test_upload_over_the_size_cap_is_413(api_url: str, storage_snapshot: None) -
     response = httpx.post(
         f"{api_url}/v1/datasets/uploads", json={"name": "big", "size": 200 << 20}, headers=_auth()
     )
-    _assert_refused(response, 413, "exceeds the limit")
+    _assert_refused(response, 422, "size", "exceeds the limit")
 
     def body() -> Iterator[bytes]:
         block = b"\0" * (1 << 20)
@@ -406,10 +406,10 @@ def test_bad_parameters_are_422_with_field_and_reason(
         headers=_auth(),
     )
     assert response.status_code == 422, response.text
-    errors = response.json()["detail"]
-    text = json.dumps(errors)
-    assert field in text
-    assert all(e["msg"] for e in errors)
+    body = response.json()
+    assert isinstance(body["detail"], str) and field in body["detail"]
+    assert all(e["msg"] for e in body["errors"])
+    assert any(field in e["loc"] + e["msg"] for e in body["errors"])
 
 
 def test_unknown_top_level_field_and_bad_chunk_size_are_422(
