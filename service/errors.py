@@ -1,0 +1,384 @@
+"""How every failure becomes an HTTP answer: one body shape ``{"detail": str}``, no traceback.
+
+- core errors (``slam_core.errors``): 422 with the core's message (file, line, field);
+- request validation: 422 naming each field and reason, never echoing the input;
+- JSON bodies are parsed strictly first (:class:`StrictJsonMiddleware`): non-finite numbers,
+  lone surrogates, over-long numbers and invalid UTF-8 are refused before anything could
+  echo them;
+- Redis unreachable: 503 with ``Retry-After``;
+- anything else: 500 with a request id, logged once with its traceback
+  (:class:`CatchAllMiddleware`), and the connection stays usable.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import re
+import secrets
+from http import HTTPStatus
+from typing import Any
+
+import redis
+from fastapi import FastAPI, Request, status
+from fastapi.exception_handlers import http_exception_handler
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from service.settings import Settings
+from service.storage import StorageError
+from slam_core.errors import ArchiveError, DatasetError, ParameterError, SlamError
+
+log = logging.getLogger("service.errors")
+
+REQUEST_ID_HEADER = "x-request-id"
+MAX_JSON_BODY = 1 << 20
+REDIS_RETRY_AFTER_S = 5
+
+
+def _core_detail(exc: SlamError) -> str:
+    if isinstance(exc, ArchiveError):
+        return f"invalid archive: {exc}"
+    if isinstance(exc, DatasetError):
+        return f"invalid dataset: {exc}"
+    if isinstance(exc, ParameterError):
+        return f"invalid parameters: {exc}"
+    return f"invalid request: {exc}"
+
+
+def _field_errors(exc: RequestValidationError) -> list[dict[str, Any]]:
+    out = []
+    for error in exc.errors():
+        loc = [str(p) for p in error.get("loc", ())]
+        if loc and loc[0] in ("body", "query", "path", "header"):
+            loc = loc[1:] or loc
+        out.append({"loc": ".".join(loc), "msg": str(error.get("msg", "")), "type": error["type"]})
+    return out
+
+
+def validation_detail(exc: RequestValidationError) -> dict[str, Any]:
+    errors = _field_errors(exc)
+    text = "; ".join(f"{e['loc']}: {e['msg']}" if e["loc"] else e["msg"] for e in errors)
+    return {"detail": text or "invalid request", "errors": errors}
+
+
+def install_error_handlers(app: FastAPI, settings: Settings) -> None:
+    """Register the handlers and the two middlewares, and make the OpenAPI document say
+    what they answer (call once, in ``create_app``)."""
+    _describe_errors(app, settings)
+
+    @app.exception_handler(SlamError)
+    async def _core_error(request: Request, exc: SlamError) -> JSONResponse:
+        return JSONResponse(
+            {"detail": _core_detail(exc)}, status_code=status.HTTP_422_UNPROCESSABLE_CONTENT
+        )
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        return JSONResponse(
+            validation_detail(exc), status_code=status.HTTP_422_UNPROCESSABLE_CONTENT
+        )
+
+    @app.exception_handler(StorageError)
+    async def _storage_error(request: Request, exc: StorageError) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=status.HTTP_400_BAD_REQUEST)
+
+    async def _redis_down(request: Request, exc: Exception) -> JSONResponse:
+        return JSONResponse(
+            {"detail": "job database unreachable, retry shortly"},
+            status_code=status.HTTP_503_SERVICE_UNAVAILABLE,
+            headers={"Retry-After": str(REDIS_RETRY_AFTER_S)},
+        )
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException) -> Response:
+        if exc.status_code == status.HTTP_405_METHOD_NOT_ALLOWED:
+            # Starlette names the methods of the first route matching the path only.
+            allowed = _methods_at(request)
+            headers = {**(exc.headers or {}), "Allow": ", ".join(sorted(allowed))}
+            return JSONResponse(
+                {
+                    "detail": f"method {request.method} not allowed here; "
+                    f"allowed: {', '.join(sorted(allowed))}"
+                },
+                status_code=405,
+                headers=headers,
+            )
+        return await http_exception_handler(request, exc)
+
+    app.add_exception_handler(redis.ConnectionError, _redis_down)
+    app.add_exception_handler(redis.TimeoutError, _redis_down)
+    app.add_middleware(StrictJsonMiddleware)
+    app.add_middleware(CatchAllMiddleware)
+
+
+def _methods_at(request: Request) -> set[str]:
+    """Methods the OpenAPI document lists for the request's path (what ``Allow`` says).
+
+    Of the path templates that match, the most specific (fewest parameters) wins, as in
+    routing: ``/v1/datasets/uploads`` is not ``/v1/datasets/{dataset_id}``.
+    """
+    best: tuple[int, set[str]] | None = None
+    for template, operations in request.app.openapi().get("paths", {}).items():
+        pattern = re.sub(r"\\\{[^}]*\\\}", "[^/]+", re.escape(template))
+        if not re.fullmatch(pattern, request.url.path):
+            continue
+        params = template.count("{")
+        methods = {m.upper() for m in operations if m.upper() in _HTTP_METHODS}
+        if best is None or params < best[0]:
+            best = (params, methods)
+        elif params == best[0]:
+            best[1].update(methods)
+    return best[1] if best is not None else set()
+
+
+_HTTP_METHODS = {"GET", "PUT", "POST", "DELETE", "PATCH", "HEAD", "OPTIONS", "TRACE"}
+
+
+def _describe_errors(app: FastAPI, settings: Settings) -> None:
+    """The OpenAPI document as served: every 422 is a ``Message`` (not FastAPI's list), and
+    limits that come from the settings are written into the request schemas."""
+    build = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        doc = build()
+        text = json.dumps(doc).replace(
+            '"#/components/schemas/HTTPValidationError"', '"#/components/schemas/Message"'
+        )
+        doc = json.loads(text)
+        schemas = doc.get("components", {}).get("schemas", {})
+        schemas.pop("HTTPValidationError", None)
+        schemas.pop("ValidationError", None)
+        limits = (
+            ("UploadCreate", "size", settings.max_upload_bytes),
+            ("JobCreate", "chunk_scans", settings.max_chunk_scans),
+        )
+        for model, field_name, maximum in limits:
+            prop = schemas.get(model, {}).get("properties", {}).get(field_name)
+            if prop is not None:
+                for variant in prop.get("anyOf", [prop]):
+                    if variant.get("type") == "integer":
+                        variant["maximum"] = maximum
+        app.openapi_schema = doc
+        return doc
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
+
+# --- strict JSON bodies --------------------------------------------------------------------
+class _BadJson(ValueError):
+    pass
+
+
+def _refuse_constant(name: str) -> float:
+    raise _BadJson(f"{name} is not a number JSON allows")
+
+
+def _finite_float(text: str) -> float | int:
+    if len(text) > 64:
+        raise _BadJson("a number longer than 64 characters")
+    value = float(text)
+    if not math.isfinite(value):
+        raise _BadJson(f"number {text[:40]} is out of range")
+    return int(value) if value.is_integer() else value
+
+
+def _bounded_int(text: str) -> int:
+    if len(text) > 64:
+        raise _BadJson("an integer longer than 64 digits")
+    return int(text)
+
+
+def _check_strings(value: object) -> None:
+    """Refuse lone surrogates anywhere (they cannot be encoded as UTF-8, so not echoed)."""
+    stack = [value]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, str):
+            try:
+                item.encode("utf-8")
+            except UnicodeEncodeError:
+                raise _BadJson("a string holds a lone surrogate (\\ud800-\\udfff)") from None
+        elif isinstance(item, dict):
+            stack.extend(item.keys())
+            stack.extend(item.values())
+        elif isinstance(item, list):
+            stack.extend(item)
+
+
+def strict_json(body: bytes) -> tuple[bytes | None, str | None]:
+    """``(canonical body, None)`` for strict JSON, else ``(None, why not)``.
+
+    The canonical body writes integral numbers as integers (``5.0`` -> ``5``): JSON has one
+    number type and JSON Schema calls 5.0 an integer, while the models are strict.
+    """
+    try:
+        text = body.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        return None, f"body is not UTF-8 (byte {exc.start})"
+    try:
+        value = json.loads(
+            text,
+            parse_constant=_refuse_constant,
+            parse_float=_finite_float,
+            parse_int=_bounded_int,
+        )
+        _check_strings(value)
+        return json.dumps(value, allow_nan=False).encode(), None
+    except _BadJson as exc:
+        return None, f"invalid JSON body: {exc}"
+    except json.JSONDecodeError as exc:
+        return None, f"invalid JSON body: {exc.msg} at line {exc.lineno} column {exc.colno}"
+    except RecursionError:
+        return None, "invalid JSON body: nested too deeply"
+
+
+class StrictJsonMiddleware:
+    """Buffer JSON request bodies (at most 1 MiB) and refuse what is not strict JSON."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or not _is_json(scope):
+            await self.app(scope, receive, send)
+            return
+        chunks: list[bytes] = []
+        size = 0
+        more = True
+        while more:
+            message = await receive()
+            if message["type"] == "http.disconnect":
+                return
+            chunk = message.get("body", b"")
+            size += len(chunk)
+            if size > MAX_JSON_BODY:
+                await _answer(scope, receive, send, 413, f"JSON body over {MAX_JSON_BODY} bytes")
+                return
+            chunks.append(chunk)
+            more = message.get("more_body", False)
+        body = b"".join(chunks)
+        if body.strip():
+            canonical, problem = strict_json(body)
+            if canonical is None:
+                await _answer(scope, receive, send, 422, str(problem))
+                return
+            body = canonical
+            headers = [(k, v) for k, v in scope["headers"] if k != b"content-length"]
+            scope = {**scope, "headers": [*headers, (b"content-length", b"%d" % len(body))]}
+        replayed = False
+
+        async def replay() -> Message:
+            nonlocal replayed
+            if replayed:
+                return await receive()
+            replayed = True
+            return {"type": "http.request", "body": body, "more_body": False}
+
+        await self.app(scope, replay, send)
+
+
+def _is_json(scope: Scope) -> bool:
+    for key, value in scope.get("headers", []):
+        if key == b"content-type":
+            return b"json" in value.lower()
+    return False
+
+
+async def _answer(scope: Scope, receive: Receive, send: Send, code: int, detail: str) -> None:
+    await JSONResponse({"detail": detail}, status_code=code)(scope, receive, send)
+
+
+# --- the last resort -----------------------------------------------------------------------
+def request_id_of(scope: Scope) -> str:
+    """The request id set by an outer middleware or the client, else a new one."""
+    state = scope.get("state") or {}
+    if isinstance(state.get("request_id"), str):
+        return str(state["request_id"])
+    for key, value in scope.get("headers", []):
+        if key == REQUEST_ID_HEADER.encode() and 0 < len(value) <= 128 and value.isascii():
+            return value.decode()
+    return secrets.token_hex(8)
+
+
+class CatchAllMiddleware:
+    """Any exception no handler took becomes a 500 naming a request id; logged once.
+
+    Also gives every error answer the one body shape: a plain-text error from a framework
+    part (e.g. a malformed Range header refused by ``FileResponse``) is rewritten as
+    ``{"detail": text}``.
+    """
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = False
+        held: Message | None = None  # the start of a plain-text error, until its body
+        text = b""
+
+        async def shaping_send(message: Message) -> None:
+            nonlocal started, held, text
+            if message["type"] == "http.response.start":
+                started = True
+                if message["status"] >= 400 and not _is_json_response(message):
+                    held = message
+                    return
+            elif held is not None and message["type"] == "http.response.body":
+                text += message.get("body", b"")
+                if message.get("more_body", False):
+                    return
+                detail = text.decode("utf-8", "replace").strip() or _reason(held["status"])
+                body = json.dumps({"detail": detail}).encode()
+                headers = [
+                    (k, v)
+                    for k, v in held.get("headers", [])
+                    if k.lower() not in (b"content-type", b"content-length")
+                ]
+                headers += [
+                    (b"content-type", b"application/json"),
+                    (b"content-length", str(len(body)).encode()),
+                ]
+                await send({**held, "headers": headers})
+                await send({"type": "http.response.body", "body": body})
+                held = None
+                return
+            await send(message)
+
+        try:
+            await self.app(scope, receive, shaping_send)
+        except Exception:
+            request_id = request_id_of(scope)
+            log.exception(
+                "request %s %s failed (request id %s)", scope["method"], scope["path"], request_id
+            )
+            if started:
+                raise  # nothing sensible can be sent any more; the server closes it
+            response = JSONResponse(
+                {"detail": f"internal error (request id {request_id})"},
+                status_code=500,
+                headers={"X-Request-ID": request_id},
+            )
+            await response(scope, receive, send)
+
+
+def _is_json_response(message: Message) -> bool:
+    for key, value in message.get("headers", []):
+        if key.lower() == b"content-type":
+            return b"json" in value.lower()
+    return False
+
+
+def _reason(code: int) -> str:
+    try:
+        return HTTPStatus(code).phrase
+    except ValueError:
+        return f"HTTP {code}"
