@@ -13,7 +13,7 @@ import os
 from pathlib import Path
 
 from fastapi import APIRouter, Request, Response
-from fastapi.responses import PlainTextResponse, RedirectResponse
+from fastapi.responses import JSONResponse, RedirectResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.staticfiles import StaticFiles
 
@@ -64,5 +64,7 @@ async def ui_file(path: str, request: Request) -> Response:
     try:
         response = await _files.get_response(name, request.scope)
     except StarletteHTTPException as exc:
-        response = PlainTextResponse(f"no file {path!r} in the web page", exc.status_code)
+        # The API's one error shape, with the page's headers.
+        detail = f"no file {path!r} in the web page"
+        response = JSONResponse({"detail": detail}, status_code=exc.status_code)
     return _secured(response)

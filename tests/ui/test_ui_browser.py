@@ -162,6 +162,9 @@ def test_upload_run_watch_and_inspect(
     assert rmse_page == pytest.approx(error["slam"]["aligned"]["rmse"], abs=2e-4)
     assert rmse_dr == pytest.approx(error["dead_reckoning"]["aligned"]["rmse"], abs=2e-4)
     assert plot.locator("polyline.series").count() == 2
+    if "profile" in summary:  # the run profile chosen from the data, and why
+        shown = page.text_content("#summary") or ""
+        assert f"Profile '{summary['profile']['name']}'" in shown, shown
 
     # The video plays in the browser (metadata decoded, a duration).
     page.wait_for_function(
@@ -214,12 +217,16 @@ def test_cancel_and_delete_a_second_job(
     page.wait_for_selector("#param-form [data-row='particles']")
     # Slow chunks (many particles, few scans each), so it is running when canceled.
     page.fill("#param-particles", "1500")
+    # A field set to its default is sent too (a profile fills only the fields not sent).
+    page.click("details[data-group='Occupancy grid'] > summary")
+    page.fill("#param-resolution", "0.2")
     page.click(
         "details[data-group='Service'] > summary"
     )  # groups other than the first start closed
     page.fill("#param-chunk_scans", "25")
     body = json.loads(page.text_content("#request-body") or "{}")
-    assert body["params"] == {"particles": 1500} and body["chunk_scans"] == 25
+    assert body["params"] == {"particles": 1500, "resolution": 0.2}
+    assert body["chunk_scans"] == 25
     page.click("#job-submit")
     page.wait_for_selector("#job-facts")
     page.wait_for_selector("#job-cancel:not([disabled])")

@@ -68,6 +68,7 @@ def test_page_files_stay_inside_the_page_folder(api_url: str) -> None:
         response = httpx.get(f"{api_url}{path}")
         assert response.status_code == 404, path
         assert "create_app" not in response.text
+        assert "detail" in response.json()
 
 
 def _events(response: httpx.Response) -> list[tuple[str, Any]]:

@@ -10,7 +10,7 @@ import { h } from './dom.js';
 // schema marks with "group" (or "x-group") goes there instead; a field in neither place
 // goes to "Other", so a new parameter always appears in the form.
 const GROUPS = [
-  ['Filter and input', ['particles', 'scan_stride', 'seed', 'max_scans']],
+  ['Profile and filter size', ['profile', 'particles', 'scan_stride', 'seed', 'max_scans']],
   ['Lidar points', ['min_range', 'max_range', 'z_min', 'z_max', 'min_points']],
   ['Occupancy grid', ['resolution', 'tile_size', 'log_odds_hit', 'log_odds_free', 'log_odds_clamp']],
   [
@@ -27,6 +27,12 @@ const GROUPS = [
   ['Frames and video', ['frame_every', 'frame_max_side', 'video', 'video_fps']],
 ];
 const GROUP_OF = new Map(GROUPS.flatMap(([group, names]) => names.map((n) => [n, group])));
+// Groups in this order: the table's, then nested models (texture, ...), then the rest.
+const groupRank = (name) => {
+  const i = GROUPS.findIndex(([group]) => group === name);
+  if (i >= 0) return i;
+  return { Other: 1000, Service: 1001 }[name] ?? 500;
+};
 
 export async function loadJobSchema() {
   const response = await fetch('/openapi.json', { credentials: 'omit', cache: 'no-cache' });
@@ -170,7 +176,8 @@ export function buildParamForm(container, { jobCreate, resolve }) {
     groups.get(f.group).push(f);
   }
   let first = true;
-  for (const [group, members] of groups) {
+  const ordered = [...groups].sort(([a], [b]) => groupRank(a) - groupRank(b));
+  for (const [group, members] of ordered) {
     const body = h('div', { class: 'fields' });
     for (const f of members) {
       const input = inputFor(f);
@@ -213,8 +220,10 @@ export function buildParamForm(container, { jobCreate, resolve }) {
         errors.push(`${f.name}: ${error}`);
         continue;
       }
+      // A field the user edited is sent even at its default value: fields not sent are
+      // the server's to fill (defaults, or the profile chosen from the data).
       const fallback = f.default === undefined ? null : f.default;
-      const changed = value !== fallback;
+      const changed = input.dataset.touched === 'yes' || value !== fallback;
       if (f.top) {
         if (changed) top[f.name] = value;
         continue;
@@ -225,10 +234,17 @@ export function buildParamForm(container, { jobCreate, resolve }) {
     return { params, effective, top, errors };
   }
 
+  for (const input of inputs.values()) {
+    const touch = () => {
+      input.dataset.touched = 'yes';
+    };
+    input.addEventListener('input', touch);
+    input.addEventListener('change', touch);
+  }
   return { read, fields: all, inputs };
 }
 
-// The parameters a finished dataset suggests, when the API provides a profile for it.
+// Put ``values`` (nested like RunParams, e.g. a job's params) into the form's inputs.
 export function applyValues(form, values, prefix = []) {
   for (const [key, value] of Object.entries(values || {})) {
     const path = [...prefix, key];

@@ -91,12 +91,24 @@ function summaryFigures(summary) {
       figure('SLAM / dead reckoning', fmt(error.slam_over_dead_reckoning, '', 3)),
     );
   }
+  const profile = summary.profile;
+  if (profile?.name) items.unshift(figure('profile chosen', profile.name));
   const timings = Object.entries(summary.timings_s || {}).filter(([, v]) => typeof v === 'number');
   return h(
     'section',
     { class: 'panel', id: 'summary' },
     h('h2', {}, 'Summary'),
     h('div', { class: 'figures' }, items),
+    profile?.name
+      ? h(
+          'div',
+          { id: 'profile-choice' },
+          h('p', {}, `Profile '${profile.name}': ${(profile.reasons || []).join('; ') || 'no reasons given'}.`),
+          Object.keys(profile.applied || {}).length
+            ? h('p', { class: 'muted' }, `It set: ${Object.entries(profile.applied).map(([k, v]) => `${k} = ${JSON.stringify(v)}`).join(', ')}.`)
+            : h('p', { class: 'muted' }, 'It set no field (the defaults are its values).'),
+        )
+      : null,
     timings.length
       ? h('table', { class: 'facts' }, h('tbody', {}, timings.map(([k, v]) => h('tr', {}, h('th', {}, `time: ${k}`), h('td', {}, formatSeconds(v))))))
       : null,

@@ -11,6 +11,7 @@ export function newJobView(root, datasetId, fromJob) {
   const facts = h('div', { id: 'job-dataset-facts' });
   const formBox = h('div', { id: 'param-form' });
   const effective = h('pre', { id: 'effective-params', class: 'code' });
+  const profileNote = h('p', { class: 'muted', id: 'profile-note' });
   const body = h('pre', { id: 'request-body', class: 'code' });
   const status = h('div', { id: 'job-status' });
   const submit = h('button', { type: 'submit', id: 'job-submit' }, 'Start the job');
@@ -25,7 +26,7 @@ export function newJobView(root, datasetId, fromJob) {
     h('p', { class: 'muted' }, 'Defaults, bounds and descriptions come from the API (RunParams). Only what you change is sent.'),
     formBox,
     h('div', { class: 'columns' },
-      h('div', {}, h('h3', {}, 'Effective parameters'), effective),
+      h('div', {}, h('h3', {}, 'Effective parameters'), profileNote, effective),
       h('div', {}, h('h3', {}, 'Request body (POST /v1/jobs)'), body),
     ),
     submit,
@@ -40,6 +41,12 @@ export function newJobView(root, datasetId, fromJob) {
     const { params, effective: all, top, errors } = paramForm.read();
     const request = { dataset_id: select.value, params, ...top };
     effective.textContent = JSON.stringify(all, null, 2);
+    // A run profile (RunParams.profile) fills the fields not sent from the data itself.
+    profileNote.textContent = 'profile' in all
+      ? `Defaults and your changes. With profile '${all.profile}', the fields you did not set ` +
+        "may be set by the profile when the job starts ('auto' picks it from the log); " +
+        'the results say which profile ran, why, and what it set.'
+      : 'Defaults and your changes.';
     body.textContent = JSON.stringify(request, null, 2);
     submit.disabled = errors.length > 0 || !select.value;
     return { request, errors };
