@@ -127,6 +127,14 @@ def test_upload_run_watch_and_inspect(
     assert counts["free"] > 2000, counts
     assert counts["unknown"] > 2000, counts
     assert counts["slam"] > 50, counts
+    # Zoomed out, the grid is drawn from pooled blocks (an occupied cell wins): walls stay.
+    for _ in range(2):
+        page.click("a.leaflet-control-zoom-out")
+        time.sleep(0.4)
+    assert _map_pixels(page)["occupied"] > 50
+    for _ in range(2):
+        page.click("a.leaflet-control-zoom-in")
+        time.sleep(0.4)
     page.locator(".leaflet-control-layers label", has_text="SLAM path").click()
     time.sleep(0.3)
     without_path = _map_pixels(page)

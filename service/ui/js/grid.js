@@ -1,7 +1,7 @@
 // The occupancy grid in the browser: occupancy.npy (float32 log-odds, row 0 = lowest y)
 // drawn into a canvas north up, in the colours of occupancy.png, at most MAX_SIDE pixels
-// a side (larger maps are shrunk by blocks; an occupied cell in a block wins, so walls
-// stay visible).
+// a side, shrunk by blocks where asked (an occupied cell in a block wins, so walls stay
+// visible at every zoom).
 
 export const COLOURS = {
   unknown: [70, 70, 110],
@@ -39,10 +39,11 @@ export function parseNpy(buffer, file = 'occupancy.npy') {
   return { shape, data };
 }
 
-// A canvas of the grid, north up; ``step`` cells per pixel.
-export function drawGrid({ shape, data }) {
+// A canvas of the grid, north up, ``step`` cells (at least) per pixel: a pixel is occupied
+// if any of its cells is, else free if any is, else unknown.
+export function drawGrid({ shape, data }, minStep = 1) {
   const [rows, cols] = shape;
-  const step = Math.max(1, Math.ceil(Math.max(rows, cols) / MAX_SIDE));
+  const step = Math.max(minStep, Math.ceil(Math.max(rows, cols) / MAX_SIDE));
   const height = Math.ceil(rows / step);
   const width = Math.ceil(cols / step);
   const canvas = document.createElement('canvas');

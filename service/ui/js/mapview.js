@@ -35,14 +35,40 @@ const CursorControl = L.Control.extend({
   },
 });
 
-async function imageLayer(jobId, names, { png, json }, className) {
+// The occupancy grid as images of decreasing detail (2, 4, 8 ... cells per pixel, an
+// occupied cell winning its block), drawn when first needed: at any zoom a cell covers
+// at least one screen pixel, so walls never drop out when zoomed out.
+function occupancyLevels(grid, meta, urls) {
+  const [ox, oy] = meta.origin;
+  const res = meta.resolution;
+  const top = oy + grid.shape[0] * res;
+  const levels = new Map();
+  async function build(step) {
+    const { canvas, step: used } = drawGrid(grid, step);
+    const url = await canvasUrl(canvas);
+    urls.push(url);
+    const cell = res * used;
+    return { url, bounds: L.latLngBounds([top - canvas.height * cell, ox], [top, ox + canvas.width * cell]) };
+  }
+  return {
+    extent: L.latLngBounds([oy, ox], [top, ox + grid.shape[1] * res]),
+    at(zoom) {
+      const cellPx = res * 2 ** zoom; // CRS.Simple: one metre is 2^zoom pixels
+      const step = cellPx >= 1 ? 1 : 2 ** Math.ceil(Math.log2(1 / cellPx));
+      if (!levels.has(step)) levels.set(step, build(step));
+      return levels.get(step);
+    },
+  };
+}
+
+async function imageLayer(jobId, names, { png, json }) {
   if (!names.has(png) || !names.has(json)) return null;
   const meta = JSON.parse(await (await getBlob(artifactPath(jobId, json))).text());
   const url = URL.createObjectURL(await getBlob(artifactPath(jobId, png)));
   const [rows, cols] = meta.shape;
   const [ox, oy] = meta.origin;
   const res = meta.resolution;
-  return { layer: L.imageOverlay(url, [[oy, ox], [oy + rows * res, ox + cols * res]], { className }), url };
+  return { layer: L.imageOverlay(url, [[oy, ox], [oy + rows * res, ox + cols * res]]), url, cell: res };
 }
 
 // Draw the map of a finished job into ``element``; trajectories: {slam, dead_reckoning,
@@ -58,25 +84,22 @@ export async function showResultMap(element, jobId, artifactNames, trajectories)
     attributionControl: false,
     preferCanvas: true,
   });
-  const overlays = {};
+  let overlays = {};
+  const cellSizes = []; // {layer, cell}: image layers and their cell size (m)
   let bounds = null;
 
+  let occupancy = null;
   if (names.has('occupancy.npy') && names.has('occupancy.json')) {
     const meta = JSON.parse(await (await getBlob(artifactPath(jobId, 'occupancy.json'))).text());
     const grid = parseNpy(await (await getBlob(artifactPath(jobId, 'occupancy.npy'))).arrayBuffer());
-    const { canvas, step } = drawGrid(grid);
-    const url = await canvasUrl(canvas);
-    urls.push(url);
-    const [ox, oy] = meta.origin;
-    const cell = meta.resolution * step;
-    const top = oy + grid.shape[0] * meta.resolution;
-    bounds = L.latLngBounds([top - canvas.height * cell, ox], [top, ox + canvas.width * cell]);
-    overlays[swatch('cells-occupancy', 'Occupancy')] = L.imageOverlay(url, bounds, { className: 'map-cells' }).addTo(map);
+    occupancy = occupancyLevels(grid, meta, urls);
+    bounds = occupancy.extent;
   }
-  const texture = await imageLayer(jobId, names, { png: 'texture.png', json: 'texture.json' }, 'map-cells');
+  const texture = await imageLayer(jobId, names, { png: 'texture.png', json: 'texture.json' });
   if (texture) {
     urls.push(texture.url);
     overlays[swatch('cells-texture', 'Texture')] = texture.layer.addTo(map);
+    cellSizes.push({ layer: texture.layer, cell: texture.cell });
   }
   // Drawn in this order: the SLAM path on top.
   const lineNames = { ground_truth: 'Ground truth', dead_reckoning: 'Dead reckoning', slam: 'SLAM path' };
@@ -87,11 +110,33 @@ export async function showResultMap(element, jobId, artifactNames, trajectories)
     overlays[swatch(`line-${key}`, label)] = line;
     bounds = bounds ? bounds.extend(line.getBounds()) : line.getBounds();
   }
+  // The texture drawn as crisp cells once a cell covers a screen pixel or more, smoothly
+  // shrunk below that (a photo-like image: averaging is right there).
+  const cellLayers = cellSizes.filter(({ layer }) => layer);
+  const sharpen = () => {
+    for (const { layer, cell } of cellLayers) {
+      layer.getElement()?.classList.toggle('map-cells', cell * 2 ** map.getZoom() >= 1);
+    }
+  };
+  map.on('zoomend', sharpen);
+  if (bounds) map.fitBounds(bounds, { padding: [12, 12] });
+  else map.setView([0, 0], 0);
+  if (occupancy) {
+    // Drawn at the level of detail of the fitted zoom, under the other layers.
+    const first = await occupancy.at(map.getZoom());
+    const layer = L.imageOverlay(first.url, first.bounds, { className: 'map-cells' }).addTo(map);
+    layer.bringToBack();
+    overlays = { [swatch('cells-occupancy', 'Occupancy')]: layer, ...overlays };
+    map.on('zoomend', async () => {
+      const level = await occupancy.at(map.getZoom());
+      layer.setUrl(level.url);
+      layer.setBounds(level.bounds);
+    });
+  }
   L.control.layers(null, overlays, { collapsed: false, position: 'topright' }).addTo(map);
   L.control.scale({ imperial: false, maxWidth: 200, position: 'bottomleft' }).addTo(map);
   new CursorControl().addTo(map);
-  if (bounds) map.fitBounds(bounds, { padding: [12, 12] });
-  else map.setView([0, 0], 0);
+  sharpen();
   return {
     map,
     layers: overlays,
