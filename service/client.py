@@ -25,9 +25,25 @@ from typing import Any
 import httpx
 
 from service.storage import sha256_file
+from slam_core import __version__
 
 ProgressFn = Callable[[int, int], None]  # (bytes done, bytes total)
+RetryFn = Callable[[str, int, float], None]  # (what went wrong, retry number, delay s)
 TERMINAL = {"succeeded", "failed", "canceled"}
+
+
+class Unreachable(Exception):
+    """The server could not be reached (or kept failing) within the retry budget."""
+
+
+def describe(exc: BaseException) -> str:
+    """One line for a connection problem: 'connection refused', 'timed out', 'HTTP 503: ..'."""
+    if isinstance(exc, httpx.ConnectError):
+        text = str(exc) or "cannot connect"
+        return "connection refused" if "refused" in text.lower() else text
+    if isinstance(exc, httpx.TimeoutException):
+        return "timed out"
+    return str(exc) or type(exc).__name__
 
 
 class ApiError(Exception):
@@ -70,15 +86,21 @@ class SlamClient:
         timeout: float = 60.0,
         part_bytes: int = 16 << 20,
         retries: int = 8,
+        retry_budget_s: float = 60.0,
+        on_retry: RetryFn | None = None,
         transport: httpx.BaseTransport | None = None,
     ) -> None:
+        """``retries`` bounds the retries of one call, ``retry_budget_s`` the seconds all
+        the waits between them add up to; ``on_retry`` hears of each before its wait."""
         self.server = server.rstrip("/")
         self.part_bytes = part_bytes
         self.retries = retries
+        self.retry_budget_s = retry_budget_s
+        self.on_retry = on_retry
         self.http = httpx.Client(
             base_url=self.server,
-            headers={"Authorization": f"Bearer {key}"},
-            timeout=httpx.Timeout(timeout, connect=10.0),
+            headers={"Authorization": f"Bearer {key}", "User-Agent": f"slam-client/{__version__}"},
+            timeout=httpx.Timeout(timeout, connect=5.0),
             transport=transport,
         )
 
@@ -92,6 +114,21 @@ class SlamClient:
         self.close()
 
     # --- plumbing --------------------------------------------------------------------------
+    def _pause(self, attempt: int, exc: BaseException, started: float) -> None:
+        """Wait before retry ``attempt + 1`` (0.5 s doubling to 10 s), or raise
+        ``Unreachable`` when the retries or the time budget are spent."""
+        delay = min(0.5 * 2**attempt, 10.0)
+        spent = time.monotonic() - started
+        if attempt >= self.retries or spent + delay > self.retry_budget_s:
+            tries = attempt + 1
+            raise Unreachable(
+                f"{self.server}: {describe(exc)} ({tries} {'try' if tries == 1 else 'tries'} "
+                f"in {spent:.0f} s)"
+            ) from exc
+        if self.on_retry is not None:
+            self.on_retry(describe(exc), attempt + 1, delay)
+        time.sleep(delay)
+
     def _call(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
         response = self.http.request(method, path, **kwargs)
         if response.status_code >= 400:
@@ -101,21 +138,22 @@ class SlamClient:
     def _json(self, method: str, path: str, **kwargs: Any) -> Any:
         return self._call(method, path, **kwargs).json()
 
-    def _retrying(self, what: Callable[[], Any]) -> Any:
-        """Run ``what``, retrying on broken connections and 5xx with backoff."""
-        delay = 0.5
-        for attempt in range(self.retries + 1):
+    def _retrying(
+        self, what: Callable[[], Any], retry_if: Callable[[ApiError], bool] | None = None
+    ) -> Any:
+        """Run ``what``, retrying on broken connections, 5xx and ``retry_if`` with backoff."""
+        started = time.monotonic()
+        attempt = 0
+        while True:
             try:
                 return what()
-            except httpx.TransportError:
-                if attempt == self.retries:
-                    raise
+            except httpx.TransportError as exc:
+                self._pause(attempt, exc, started)
             except ApiError as exc:
-                if exc.status < 500 or attempt == self.retries:
+                if exc.status < 500 and not (retry_if is not None and retry_if(exc)):
                     raise
-            time.sleep(delay)
-            delay = min(delay * 2, 10.0)
-        raise AssertionError("unreachable")
+                self._pause(attempt, exc, started)
+            attempt += 1
 
     # --- datasets ----------------------------------------------------------------------------
     @contextmanager
@@ -146,22 +184,13 @@ class SlamClient:
 
     def _commit(self, upload_id: str) -> dict[str, Any]:
         """Commit; retried on a lost answer (the server then returns the same dataset)."""
-        delay = 0.5
-        for attempt in range(self.retries + 1):
-            try:
-                return dict(
-                    self._json("POST", f"/v1/datasets/uploads/{upload_id}/commit", timeout=None)
-                )
-            except httpx.TransportError:
-                if attempt == self.retries:
-                    raise
-            except ApiError as exc:
-                busy = exc.status == 409 and "busy" in exc.detail
-                if not (busy or exc.status >= 500) or attempt == self.retries:
-                    raise
-            time.sleep(delay)
-            delay = min(delay * 2, 10.0)
-        raise AssertionError("unreachable")
+        path = f"/v1/datasets/uploads/{upload_id}/commit"
+        return dict(
+            self._retrying(
+                lambda: self._json("POST", path, timeout=None),
+                retry_if=lambda exc: exc.status == 409 and "busy" in exc.detail,
+            )
+        )
 
     def _send_parts(
         self, archive: Path, upload: dict[str, Any], progress: ProgressFn | None
@@ -170,6 +199,7 @@ class SlamClient:
         part = min(self.part_bytes, int(upload["max_part_bytes"]))
         offset = int(upload["offset"])
         failures = 0
+        started = time.monotonic()
         with archive.open("rb") as fh:
             while offset < size:
                 fh.seek(offset)
@@ -183,14 +213,12 @@ class SlamClient:
                         headers={"Content-Type": "application/octet-stream"},
                     )
                     offset = int(state["offset"])
-                    failures = 0
+                    failures, started = 0, time.monotonic()
                 except (httpx.TransportError, ApiError) as exc:
                     if isinstance(exc, ApiError) and exc.status not in (409,) and exc.status < 500:
                         raise
+                    self._pause(failures, exc, started)
                     failures += 1
-                    if failures > self.retries:
-                        raise
-                    time.sleep(min(0.5 * 2**failures, 10.0))
                     # Ask the server where it stands: the part may have half arrived.
                     state = self._retrying(
                         lambda: self._json("GET", f"/v1/datasets/uploads/{upload['id']}")
@@ -287,6 +315,7 @@ class SlamClient:
     def _download_one(self, job_id: str, entry: dict[str, Any], target: Path) -> None:
         partial = target.with_name(target.name + ".part")
         url = f"/v1/jobs/{job_id}/artifacts/{entry['name']}"
+        started = time.monotonic()
         for attempt in range(self.retries + 1):
             have = partial.stat().st_size if partial.exists() else 0
             headers = {"Range": f"bytes={have}-"} if 0 < have < int(entry["size"]) else {}
@@ -302,10 +331,8 @@ class SlamClient:
                         for block in response.iter_bytes(1 << 20):
                             fh.write(block)
                 break
-            except httpx.TransportError:
-                if attempt == self.retries:
-                    raise
-                time.sleep(min(0.5 * 2**attempt, 10.0))
+            except httpx.TransportError as exc:
+                self._pause(attempt, exc, started)
         digest = sha256_file(partial)
         if digest != entry["sha256"]:
             partial.unlink(missing_ok=True)

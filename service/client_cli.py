@@ -13,26 +13,63 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import httpx
 from tqdm import tqdm
 
-from service.client import ApiError, SlamClient
+from service.client import ApiError, SlamClient, Unreachable, describe
+from slam_core.cli import EPILOG, add_model_arguments, add_params_file_option, model_from_args
+from slam_core.config import RunParams
+from slam_core.errors import SlamError
+
+EXIT_BAD_INPUT, EXIT_UNREACHABLE, EXIT_JOB_FAILED = 2, 3, 4
+
+
+class UsageError(SlamError):
+    """A client option is missing or wrong (exit 2)."""
 
 
 def _connection_options(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument(
+    group = parser.add_argument_group("server")
+    group.add_argument(
         "--server",
+        metavar="URL",
         default=os.environ.get("SLAM_SERVER", "http://127.0.0.1:8000"),
-        help="service URL (env SLAM_SERVER)",
+        help="service URL (env SLAM_SERVER; default %(default)s)",
     )
-    parser.add_argument(
-        "--key", default=os.environ.get("SLAM_API_KEY"), help="API key (env SLAM_API_KEY)"
-    )
+    group.add_argument(
+        "--key", metavar="KEY", default=os.environ.get("SLAM_API_KEY"),
+        help="API key (env SLAM_API_KEY)",
+    )  # fmt: skip
+    group.add_argument(
+        "--retries", metavar="N", type=int, default=5,
+        help="retries of a call on a broken connection or a 5xx answer (default %(default)s)",
+    )  # fmt: skip
+    group.add_argument(
+        "--retry-budget", metavar="SECONDS", type=float, default=30.0,
+        help="at most this long waiting between retries of one call (default %(default)s)",
+    )  # fmt: skip
 
 
 def _client(args: argparse.Namespace) -> SlamClient:
     if not args.key:
-        raise SystemExit(f"slam {args.command}: error: no API key (--key or SLAM_API_KEY)")
-    return SlamClient(args.server, args.key)
+        raise UsageError("no API key: give --key KEY or set SLAM_API_KEY")
+    if not args.server.startswith(("http://", "https://")):
+        raise UsageError(f"--server {args.server!r}: give a URL such as http://127.0.0.1:8000")
+
+    def told(problem: str, attempt: int, delay: float) -> None:
+        print(
+            f"slam {args.command}: {args.server}: {problem}; retry {attempt}/{args.retries} "
+            f"in {delay:.1f} s",
+            file=sys.stderr,
+        )
+
+    return SlamClient(
+        args.server,
+        args.key,
+        retries=max(0, args.retries),
+        retry_budget_s=args.retry_budget,
+        on_retry=told,
+    )
 
 
 def _bytes_bar(desc: str, quiet: bool) -> tuple[tqdm[Any], Any]:
@@ -67,10 +104,9 @@ def _download(client: SlamClient, job_id: str, out: Path, quiet: bool) -> list[P
 
 
 def cmd_submit(args: argparse.Namespace) -> int:
-    from slam_core.cli import model_from_args
-    from slam_core.config import RunParams
-
     params = model_from_args(RunParams, args).model_dump(mode="json", exclude_defaults=True)
+    if not Path(args.dataset).exists():
+        raise UsageError(f"{args.dataset}: no such file or folder")
     with _client(args) as client:
         bar, update = _bytes_bar("upload", args.quiet)
         with bar:
@@ -83,7 +119,7 @@ def cmd_submit(args: argparse.Namespace) -> int:
         job = _follow(client, job["id"], args.quiet)
         if job["state"] != "succeeded":
             print(f"job {job['id']} {job['state']}: {job.get('error') or ''}", file=sys.stderr)
-            return 1
+            return EXIT_JOB_FAILED
         if args.out:
             paths = _download(client, job["id"], Path(args.out), args.quiet)
             print(f"{len(paths)} artefacts in {args.out}", file=sys.stderr)
@@ -111,7 +147,7 @@ def cmd_status(args: argparse.Namespace) -> int:
         if args.follow and job["state"] not in ("succeeded", "failed", "canceled"):
             job = _follow(client, args.job_id, quiet=False)
     print(json.dumps(job, indent=2))
-    return 0 if job["state"] != "failed" else 1
+    return 0 if job["state"] != "failed" else EXIT_JOB_FAILED
 
 
 def cmd_download(args: argparse.Namespace) -> int:
@@ -123,33 +159,48 @@ def cmd_download(args: argparse.Namespace) -> int:
 
 
 def _guard(func: Any) -> Any:
+    """Server trouble as one line and its exit status: unreachable, or the key refused,
+    or a server error after the retries: 3; a request refused as invalid: 2."""
+
     def run(args: argparse.Namespace) -> int:
         try:
             return int(func(args))
+        except Unreachable as exc:
+            code, message = EXIT_UNREACHABLE, f"server unreachable: {exc}"
+        except httpx.TransportError as exc:
+            code, message = EXIT_UNREACHABLE, f"server unreachable: {args.server}: {describe(exc)}"
         except ApiError as exc:
-            print(f"slam {args.command}: error: {exc}", file=sys.stderr)
-            return 2
+            refused = exc.status in (401, 403) or exc.status >= 500
+            code = EXIT_UNREACHABLE if refused else EXIT_BAD_INPUT
+            message = f"{'server refused' if refused else 'refused'}: {exc}"
+        print(f"slam {args.command}: error: {message}", file=sys.stderr)
+        return code
 
     return run
 
 
 def add_client_commands(subparsers: Any) -> None:
     """Add the client commands to the ``slam`` parser's subparsers."""
-    p = subparsers.add_parser("submit", help="upload a dataset to a SLAM server and run a job")
-    p.add_argument("dataset", help="dataset folder, zip or tar.gz")
+    p = subparsers.add_parser(
+        "submit",
+        help="upload a dataset to a SLAM server and run a job",
+        usage="slam submit DATASET --server URL --key KEY [--wait [--out DIR]] [--params FILE] "
+        "[options]",
+        epilog=EPILOG,
+    )
+    p.add_argument("dataset", metavar="DATASET", help="dataset folder, zip or tar.gz")
     _connection_options(p)
-    p.add_argument("--name", default=None, help="label of the dataset on the server")
-    p.add_argument("--chunk-scans", type=int, default=None, help="scans per worker task")
+    p.add_argument("--name", metavar="NAME", default=None, help="label of the dataset")
+    p.add_argument(
+        "--chunk-scans", metavar="N", type=int, default=None, help="scans per worker task"
+    )
     p.add_argument("--wait", action="store_true", help="follow the job until it ends")
-    p.add_argument("--out", default=None, help="with --wait: download the artefacts here")
+    p.add_argument(
+        "--out", metavar="DIR", default=None, help="with --wait: download the artefacts here"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
-    try:
-        from slam_core.cli import add_model_arguments
-        from slam_core.config import RunParams
-
-        add_model_arguments(p, RunParams)
-    except ImportError:
-        pass
+    add_params_file_option(p)
+    add_model_arguments(p, RunParams)
     p.set_defaults(func=_guard(cmd_submit))
 
     p = subparsers.add_parser("jobs", help="list the jobs on a SLAM server")
@@ -169,6 +220,6 @@ def add_client_commands(subparsers: Any) -> None:
     p = subparsers.add_parser("download", help="download the artefacts of a finished job")
     p.add_argument("job_id")
     _connection_options(p)
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", metavar="DIR", required=True)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_guard(cmd_download))

@@ -15,6 +15,7 @@ from service.settings import Settings
 RUN_CHUNK = "slam.run_chunk"
 RENDER = "slam.render"
 TEXTURE_CHUNK = "slam.texture_chunk"
+WEBHOOK = "slam.webhook"
 
 STAGE_TASKS: dict[str, str] = {"slam": RUN_CHUNK, "texture": TEXTURE_CHUNK, "render": RENDER}
 
@@ -62,6 +63,9 @@ class TaskQueue:
         self.app.send_task(
             STAGE_TASKS[stage], args=[job_id, step], queue=self.queue, countdown=countdown
         )
+
+    def send_webhook(self, job_id: str, attempt: int = 1, countdown: float | None = None) -> None:
+        self.app.send_task(WEBHOOK, args=[job_id, attempt], queue=self.queue, countdown=countdown)
 
     def close(self) -> None:
         self.app.close()

@@ -84,7 +84,18 @@ class Settings(BaseSettings):
     )
     queue_name: str = Field(default="slam", description="Celery queue of the chunk tasks.")
 
-    @field_validator("api_keys", mode="before")
+    # --- job notifications -----------------------------------------------------------------
+    webhook_allowed_hosts: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="Hosts a job's webhook_url may name, comma separated (none: no webhooks).",
+    )
+    webhook_max_attempts: int = Field(default=5, gt=0, le=20, description="Calls per webhook.")
+    webhook_backoff_s: float = Field(
+        default=2.0, gt=0, description="Wait before the first retry; doubles after each."
+    )
+    webhook_timeout_s: float = Field(default=10.0, gt=0, description="Timeout of one call.")
+
+    @field_validator("api_keys", "webhook_allowed_hosts", mode="before")
     @classmethod
     def _split_keys(cls, value: object) -> object:
         if isinstance(value, str):

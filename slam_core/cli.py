@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import types
 import typing
@@ -18,19 +19,48 @@ def _print_json(obj: object) -> None:
 
 
 # ---------------------------------------------------------------- model <-> argparse
+# The --help sections of the RunParams options; a field not named here is a filter option.
+HELP_GROUPS: dict[str, tuple[str, ...]] = {
+    "input": (
+        "scan_stride", "max_scans", "min_range", "max_range", "z_min", "z_max", "min_points",
+        "max_speed", "max_yaw_rate",
+    ),
+    "map": ("resolution", "tile_size", "log_odds_hit", "log_odds_free", "log_odds_clamp"),
+    "texture": ("texture",),
+    "output": ("frame_every", "frame_max_side", "video", "video_fps", "rerun"),
+}  # fmt: skip
+GROUP_TITLES = {
+    "input": "input: which scans and points are used",
+    "filter": "filter: particles, observation model, resampling, motion noise, back end",
+    "map": "map: the occupancy grid",
+    "texture": "texture: the road texture from the stereo images",
+    "output": "output: frames, video, recording",
+}
+_GROUP_OF = {name: group for group, names in HELP_GROUPS.items() for name in names}
+
+
+def _groups(parser: argparse.ArgumentParser) -> dict[str, Any]:
+    return {key: parser.add_argument_group(title) for key, title in GROUP_TITLES.items()}
+
+
 def add_model_arguments(
-    parser: argparse.ArgumentParser, model: type[Any], prefix: str = ""
+    parser: argparse.ArgumentParser,
+    model: type[Any],
+    prefix: str = "",
+    groups: dict[str, Any] | None = None,
 ) -> None:
-    """One ``--option`` per field of a pydantic model, typed from its annotation; nested
-    models give ``--outer-inner`` options."""
+    """One ``--option`` per field of a pydantic model, typed from its annotation, in the
+    ``--help`` sections of ``HELP_GROUPS``; nested models give ``--outer-inner`` options."""
     from pydantic import BaseModel
 
+    groups = groups if groups is not None else _groups(parser)
     for name, info in model.model_fields.items():
         dest = prefix + name
         flag = "--" + dest.replace("__", "-").replace("_", "-")
+        target = groups[_GROUP_OF.get(dest.split("__")[0], "filter")]
         annotation = info.annotation
         if isinstance(annotation, type) and issubclass(annotation, BaseModel):
-            add_model_arguments(parser, annotation, dest + "__")
+            add_model_arguments(parser, annotation, dest + "__", groups)
             continue
         origin = typing.get_origin(annotation)
         args = [a for a in typing.get_args(annotation) if a is not type(None)]
@@ -40,20 +70,23 @@ def add_model_arguments(
             args = list(typing.get_args(annotation))
         help_text = (info.description or "") + f" (default: {info.default})"
         if annotation is bool:
-            parser.add_argument(
+            target.add_argument(
                 flag, dest=dest, action=argparse.BooleanOptionalAction, default=None, help=help_text
             )
         elif origin is typing.Literal:
-            parser.add_argument(
+            target.add_argument(
                 flag, dest=dest, choices=[str(a) for a in args], default=None, help=help_text
             )
         elif annotation in (int, float, str):
             kind = _or_none(annotation) if optional else annotation
             extra = " ('none' to unset)" if optional else ""
-            parser.add_argument(flag, dest=dest, type=kind, default=None, help=help_text + extra)
+            metavar = annotation.__name__.upper() + ("|none" if optional else "")
+            target.add_argument(
+                flag, dest=dest, type=kind, default=None, metavar=metavar, help=help_text + extra
+            )
         else:  # tuples, lists: JSON on the command line
-            parser.add_argument(
-                flag, dest=dest, type=json.loads, default=None, help=help_text + " [JSON]"
+            target.add_argument(
+                flag, dest=dest, type=json.loads, default=None, metavar="JSON", help=help_text
             )
 
 
@@ -82,22 +115,87 @@ def model_values(args: argparse.Namespace) -> dict[str, Any]:
     return values
 
 
+def read_params_file(path: Path) -> dict[str, Any]:
+    """The run parameters in a JSON or YAML file (the API's ``params`` object)."""
+    import yaml
+
+    from slam_core.errors import ParameterError
+
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ParameterError(f"--params {path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise ParameterError(f"--params {path}: not a text file") from None
+    try:
+        # JSON is YAML, but JSON's own parser gives the better message for a .json file.
+        data = json.loads(text) if path.suffix.lower() == ".json" else yaml.safe_load(text)
+    except json.JSONDecodeError as exc:
+        raise ParameterError(f"{path}, line {exc.lineno}: {exc.msg}") from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f", line {mark.line + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise ParameterError(f"{path}{where}: {problem}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ParameterError(f"{path}: expected a mapping of parameter names to values")
+    return data
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in over.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def _given(values: dict[str, Any], loc: tuple[Any, ...]) -> bool:
+    node: Any = values
+    for part in loc:
+        if not isinstance(node, dict) or part not in node:
+            return False
+        node = node[part]
+    return True
+
+
 def model_from_args(model: type[Any], args: argparse.Namespace) -> Any:
-    """Build the model from the options the user gave; validation errors become a
-    ParameterError naming each option and its problem."""
+    """Build the model from ``--params FILE`` (if given) with the options the user gave on
+    top; validation errors become a ParameterError naming each option (or the file and
+    the field) and its problem."""
     from pydantic import ValidationError
 
     from slam_core.errors import ParameterError
 
-    given = {k: v for k, v in model_values(args).items() if k in model.model_fields}
+    params_file = getattr(args, "params", None)
+    from_file = read_params_file(Path(params_file)) if params_file else {}
+    options = {k: v for k, v in model_values(args).items() if k in model.model_fields}
     try:
-        return model(**given)
+        return model(**_merge(from_file, options))
     except ValidationError as exc:
-        problems = "; ".join(
-            f"--{'-'.join(str(p) for p in e['loc']).replace('_', '-')}: {e['msg']}"
-            for e in exc.errors()
-        )
-        raise ParameterError(problems) from None
+        problems = []
+        for e in exc.errors():
+            loc = tuple(e["loc"])
+            if _given(options, loc) or not params_file:
+                where = "--" + "-".join(str(p) for p in loc).replace("_", "-")
+            else:
+                where = f"{params_file}: {'.'.join(str(p) for p in loc)}"
+            problems.append(f"{where}: {e['msg']}")
+        raise ParameterError("; ".join(problems)) from None
+
+
+def add_params_file_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--params",
+        metavar="FILE",
+        default=None,
+        help="run parameters from a JSON or YAML file (the API's params object); "
+        "options given on the command line override it",
+    )
 
 
 # ---------------------------------------------------------------- commands
@@ -163,15 +261,61 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def writable_folder(path: Path, option: str = "--out") -> Path:
+    """Create ``path`` (and parents) now, so a mistake is told before minutes of work."""
+    from slam_core.errors import ParameterError
+
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".slam-write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        reason = exc.strerror or str(exc)
+        if isinstance(exc, FileExistsError | NotADirectoryError):
+            reason = "a file is in the way (a folder is needed)"
+        raise ParameterError(f"{option} {path}: cannot write there: {reason}") from None
+    return path
+
+
+def run_report(summary: dict[str, Any], out: Path) -> list[str]:
+    """A few lines for a person: scans and time, the trajectory error, where the files are."""
+    timings = summary.get("timings_s", {})
+    total = float(timings.get("total", 0.0)) + float(timings.get("artifacts", 0.0))
+    scans = int(summary.get("scans_processed", 0))
+    rate = f" ({scans / total:.0f} scans/s)" if total > 0 else ""
+    lines = [f"{scans} scans in {total:.1f} s{rate}"]
+    error = summary.get("trajectory_error")
+    if error:
+        slam = error["slam"]["aligned"]["rmse"]
+        dead = error["dead_reckoning"]["aligned"]["rmse"]
+        lines.append(
+            f"trajectory error (RMSE after SE(2) alignment): SLAM {slam:.3f} m, "
+            f"dead reckoning {dead:.3f} m"
+        )
+    else:
+        lines.append("trajectory error: no ground truth in this dataset")
+    bad = {k: v for k, v in summary.get("bad_input", {}).items() if v}
+    if bad:
+        lines.append("skipped: " + ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in bad.items()))
+    texture = summary.get("texture")
+    if texture and "error" in texture:
+        lines.append(f"texture: {texture['error']}")
+    names = sorted(Path(f).name for f in summary.get("files", []))
+    lines.append(f"{len(names)} files in {out}: " + ", ".join(names))
+    lines.append(f"the map: {out / 'occupancy.png'}; all facts: {out / 'summary.json'}")
+    return lines
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from slam_core.config import RunParams
     from slam_core.pipeline import run_slam
 
     params = model_from_args(RunParams, args)
-    summary = run_slam(Path(args.dataset), Path(args.out), params, progress=not args.quiet)
+    out = writable_folder(Path(args.out))
+    summary = run_slam(Path(args.dataset), out, params, progress=not args.quiet)
     if not args.quiet:
-        _print_json({k: summary[k] for k in ("timings", "error") if k in summary})
-        print(f"artefacts in {args.out}")
+        print("\n".join(run_report(summary, out)))
     return 0
 
 
@@ -198,9 +342,23 @@ def _drift_defaults() -> dict[str, float]:
     return dict(DriftModel().__dict__)
 
 
+EPILOG = """exit status: 0 done; 2 bad input or usage (a file, an option, a parameter, or a
+request the server refused as invalid); 3 the server is unreachable or refused the key;
+4 the job ended failed or canceled; 1 a bug (please report it; SLAM_DEBUG=1 shows the
+traceback); 130 interrupted."""
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="slam", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
+    from slam_core import __version__
+
+    parser = argparse.ArgumentParser(
+        prog="slam",
+        description=__doc__,
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--version", action="version", version=f"slam {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser("synth", help="generate a drive with ground truth in the dataset layout")
     p.add_argument("out")
@@ -248,16 +406,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_convert)
 
-    p = sub.add_parser("run", help="particle-filter SLAM on a dataset")
-    p.add_argument("dataset")
-    p.add_argument("--out", required=True)
-    p.add_argument("--quiet", action="store_true")
-    try:
-        from slam_core.config import RunParams
+    p = sub.add_parser(
+        "run",
+        help="particle-filter SLAM on a dataset",
+        usage="slam run DATASET --out DIR [--params FILE] [options]",
+        epilog=EPILOG,
+    )
+    p.add_argument("dataset", metavar="DATASET", help="folder, .zip, .tar.gz or CARMEN log")
+    p.add_argument("--out", required=True, metavar="DIR", help="folder for the artefacts")
+    p.add_argument("--quiet", action="store_true", help="no progress bars, no report")
+    add_params_file_option(p)
+    from slam_core.config import RunParams
 
-        add_model_arguments(p, RunParams)
-    except ImportError:  # engine not installed in this build
-        pass
+    add_model_arguments(p, RunParams)
     p.set_defaults(func=cmd_run)
 
     try:
@@ -271,16 +432,30 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    name = f"slam {args.command}"
     try:
         return int(args.func(args))
     except SlamError as exc:
-        print(f"slam {args.command}: error: {exc}", file=sys.stderr)
+        print(f"{name}: error: {exc}", file=sys.stderr)
         return 2
     except BrokenPipeError:  # output piped into head and the like
         return 0
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except OSError as exc:  # a file named on the command line: missing, unreadable, ...
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"{name}: error: {where}{exc.strerror or exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:
+        if os.environ.get("SLAM_DEBUG"):
+            raise
+        print(
+            f"{name}: internal error (a bug, please report it; SLAM_DEBUG=1 shows the "
+            f"traceback): {type(exc).__name__}: {exc}",
+            file=sys.stderr,
+        )
+        return 1
 
 
 if __name__ == "__main__":

@@ -186,6 +186,11 @@ class RunParams(BaseModel):
     frame_max_side: int = Field(1024, ge=64, le=8192, description="Largest frame side (pixels).")
     video: bool = Field(True, description="Make slam.mp4 (H.264) and preview.webp from frames.")
     video_fps: float = Field(20.0, gt=0.0, le=120.0, description="Frames per second of the video.")
+    rerun: bool = Field(
+        False,
+        description="Also write run.rrd, a Rerun recording (map, paths, scans, images); "
+        "needs the optional extra slam-service[rerun].",
+    )
     texture: TextureParams = Field(
         default_factory=TextureParams, description="Texture map from the stereo images."
     )

@@ -16,9 +16,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from slam_core.artifacts import COLOURS
 from slam_core.errors import SlamError
 from slam_core.grid import TiledGrid
+from slam_core.mapdraw import COLOURS, annotate, paint_texture, thicken_walls, wall_thickness
 
 PARTICLE_COLOUR = (60, 220, 60)
 
@@ -54,8 +54,10 @@ def render_frame(
     particles: np.ndarray | None = None,
     max_side: int = 1024,
     texture: tuple[np.ndarray, np.ndarray, tuple[float, float], float] | None = None,
+    caption: str = "",
 ) -> np.ndarray:
-    """(H, W, 3) uint8 RGB frame, north up, at most ``max_side`` pixels on a side.
+    """(H, W, 3) uint8 RGB frame, north up, the map at most ``max_side`` pixels on a side,
+    with a strip below it: a scale bar and ``caption`` (e.g. :func:`frame_caption`).
 
     ``path_xy``: (N, 2) world path in metres; ``particles``: (P, 3) poses to dot;
     ``texture``: (RGB image north up, coverage mask, lower-left world corner, cell size)
@@ -74,11 +76,9 @@ def render_frame(
     img[lo < 0] = COLOURS["free"]
     if texture is not None and lo.size:
         paint_texture(img, origin, cell, *texture)
-    occupied = (lo > 0).astype(np.uint8)
-    if factor <= 2:  # one-cell walls would vanish when the video scales the frame down
-        occupied = np.asarray(cv2.dilate(occupied, np.ones((2, 2), np.uint8)), np.uint8)
-    img[occupied > 0] = COLOURS["occupied"]
     img = img[::-1].copy()  # north up
+    # Walls at least 2 px: one-cell walls would vanish when the video scales the frame down.
+    img[thicken_walls((lo > 0)[::-1], wall_thickness(max(img.shape[:2])))] = COLOURS["occupied"]
 
     def to_px(xy: np.ndarray) -> np.ndarray:
         col = (xy[:, 0] - origin[0]) / cell
@@ -92,35 +92,12 @@ def render_frame(
     if particles is not None and img.size:
         for x, y in to_px(particles[:, :2]):
             cv2.circle(img, (int(x), int(y)), 1, PARTICLE_COLOUR, -1)
-    return img
+    return annotate(img, cell, caption, legend=False)
 
 
-def paint_texture(
-    img: np.ndarray,
-    origin: np.ndarray,
-    cell: float,
-    tex_rgb: np.ndarray,
-    tex_mask: np.ndarray,
-    tex_origin: tuple[float, float],
-    tex_cell: float,
-    where: np.ndarray | None = None,
-) -> None:
-    """Paint the texture into a map picture, sampled at each pixel's centre.
-
-    img: (H, W, 3) RGB with row 0 = lowest y, pixels ``cell`` m from world ``origin``;
-    tex_*: ``TextureMap.mean_image`` (north up) and its cell size. Only pixels the texture
-    covers are painted, and of those only ``where`` ((H, W) bool) when given.
-    """
-    rows, cols = np.mgrid[0 : img.shape[0], 0 : img.shape[1]]
-    x = origin[0] + (cols + 0.5) * cell
-    y = origin[1] + (rows + 0.5) * cell
-    tc = np.floor((x - tex_origin[0]) / tex_cell).astype(np.int64)
-    tr = tex_rgb.shape[0] - 1 - np.floor((y - tex_origin[1]) / tex_cell).astype(np.int64)
-    ok = (tc >= 0) & (tr >= 0) & (tc < tex_rgb.shape[1]) & (tr < tex_rgb.shape[0])
-    if where is not None:
-        ok &= where
-    ok[ok] = tex_mask[tr[ok], tc[ok]]
-    img[ok] = tex_rgb[tr[ok], tc[ok]]
+def frame_caption(elapsed_s: float, scans_done: int, scans_total: int) -> str:
+    """``t 12.3 s  scan 500 / 3000``: seconds since the first scan, scans processed of all."""
+    return f"t {elapsed_s:.1f} s  scan {scans_done} / {scans_total}"
 
 
 def write_png(path: Path, rgb: np.ndarray) -> None:

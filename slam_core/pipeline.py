@@ -8,8 +8,6 @@ summary. ``run_slam`` chains the three with a progress bar.
 from __future__ import annotations
 
 import json
-import resource
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -17,15 +15,14 @@ from typing import Any
 from tqdm import tqdm
 
 from slam_core.artifacts import write_run_files
+from slam_core.backend import final_result
 from slam_core.config import RunParams
 from slam_core.engine import SlamEngine, SlamInputs
-from slam_core.grid import TiledGrid
-from slam_core.io.dataset import Dataset, dataset_facts, open_dataset
-from slam_core.metrics import trajectory_error
+from slam_core.io.dataset import Dataset, open_dataset
 from slam_core.motion import odometry_of
+from slam_core.products import finish_run, new_texture_builder, run_with_frames
+from slam_core.summary import EngineResult, summarise
 from slam_core.trajectory import Trajectory
-
-EngineResult = tuple[Trajectory, TiledGrid, dict[str, Any]]
 
 
 def prepare_inputs(
@@ -45,60 +42,6 @@ def prepare_inputs(
         odometry=odo,
         meta={"root": str(dataset.root)},
     )
-
-
-def peak_memory_mb() -> float:
-    """Peak resident memory of this process so far (MB)."""
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return float(rss) / (1024.0 * 1024.0 if sys.platform == "darwin" else 1024.0)
-
-
-def summarise(
-    result: EngineResult,
-    dataset: Dataset,
-    params: RunParams,
-    timings: dict[str, float],
-    odometry: Trajectory,
-) -> dict[str, Any]:
-    """summary.json: parameters, dataset facts, timings, filter statistics, errors."""
-    traj, grid, stats = result
-    dr = Trajectory(traj.t_ns.copy(), odometry.interpolate(traj.t_ns))
-    engine_s = timings.get("engine", 0.0)
-    total_s = sum(timings.values())
-    summary: dict[str, Any] = {
-        "params": params.model_dump(),
-        "dataset": dataset_facts(dataset),
-        "scans_processed": len(traj),
-        "timings_s": {**timings, "total": total_s, "engine_stages": stats["timings_s"]},
-        "scans_per_second": {
-            "engine": len(traj) / engine_s if engine_s > 0 else None,
-            "end_to_end": len(traj) / total_s if total_s > 0 else None,
-        },
-        "peak_memory_mb": peak_memory_mb(),
-        "filter": {k: v for k, v in stats.items() if k != "timings_s"},
-        "bad_input": {
-            "empty_scans": stats["empty_scans"],
-            "stationary_scans": stats["stationary_scans"],
-            "odometry_jumps": stats["odometry_jumps"],
-        },
-        "map": {
-            "tiles": grid.n_tiles,
-            "tile_size": grid.tile_size,
-            "resolution": grid.resolution,
-            "bytes": grid.memory_bytes,
-        },
-    }
-    gt = dataset.ground_truth
-    if gt is not None and len(traj) >= 2:
-        slam_err = trajectory_error(traj, gt, align=True)
-        dr_err = trajectory_error(dr, gt, align=True)
-        summary["trajectory_error"] = {"slam": slam_err, "dead_reckoning": dr_err}
-        s_rmse = slam_err["aligned"]["rmse"]  # type: ignore[index]
-        d_rmse = dr_err["aligned"]["rmse"]  # type: ignore[index]
-        summary["trajectory_error"]["slam_over_dead_reckoning"] = (
-            s_rmse / d_rmse if d_rmse > 0 else None
-        )
-    return summary
 
 
 def write_artifacts(
@@ -122,9 +65,6 @@ def run_slam(
 ) -> dict[str, Any]:
     """Open the dataset, run SLAM over it (a frame every ``frame_every`` scans), build the
     texture from its stereo pairs, write every artefact; returns the summary."""
-    from slam_core.backend import final_result
-    from slam_core.products import finish_run, new_texture_builder, run_with_frames
-
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     dataset = open_dataset(dataset_path)

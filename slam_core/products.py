@@ -8,19 +8,17 @@ end), so a chunked job and an uninterrupted run write the same files.
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import cv2
-import numpy as np
-
+from slam_core.artifacts import TextureImage, write_run_files
 from slam_core.engine import SlamEngine
-from slam_core.errors import SlamError
-from slam_core.frames import paint_texture, render_frame, write_png, write_preview, write_video
+from slam_core.frames import frame_caption, render_frame, write_png, write_preview, write_video
 from slam_core.io.dataset import Dataset
+from slam_core.rerun_log import write_recording
+from slam_core.summary import summarise
 from slam_core.texture import TextureParams
 from slam_core.texture_stage import (
     TextureBuilder,
@@ -43,7 +41,11 @@ def write_engine_frame(engine: SlamEngine, folder: Path, max_side: int) -> Path:
     path = frame_path(folder, engine.scans_done)
     done = engine.scans_done
     trajectory_xy = engine.poses[:done, :2]
-    write_png(path, render_frame(engine.grid, trajectory_xy, engine.particles, max_side))
+    stamps, stride = engine.inputs.scan_t, engine.params.scan_stride
+    elapsed = (int(stamps[(done - 1) * stride]) - int(stamps[0])) / 1e9 if done else 0.0
+    caption = frame_caption(elapsed, done, engine.n_scans)
+    frame = render_frame(engine.grid, trajectory_xy, engine.particles, max_side, caption=caption)
+    write_png(path, frame)
     return path
 
 
@@ -85,44 +87,20 @@ def new_texture_builder(
     return TextureBuilder(pairs, rig, trajectory, params)
 
 
-def write_texture_products(
-    out_dir: Path,
-    builder: TextureBuilder,
-    dataset: Dataset,
-    trajectory: Trajectory,
-    occupancy_png: Path | None,
-) -> tuple[list[Path], dict[str, Any]]:
-    """texture.png/.npy/.json, the occupancy map with the texture, and the texture summary."""
+def texture_products(
+    out_dir: Path, builder: TextureBuilder, dataset: Dataset, trajectory: Trajectory
+) -> tuple[list[Path], dict[str, Any], TextureImage | None]:
+    """texture.png/.npy/.json, the texture summary, and the texture as a picture for the
+    map files (None when no road point was found)."""
     stats = builder.stats()
     if builder.texture.cells_covered() == 0:
         stats["error"] = "no road points were found in the images"
-        return [], stats
+        return [], stats, None
     paths = write_texture(out_dir, builder.texture)
-    if occupancy_png is not None and occupancy_png.is_file():
-        paths.append(_overlay(out_dir, occupancy_png, builder))
     metrics = texture_metrics(builder.texture, dataset.root, trajectory.xy)
     if metrics is not None:
         stats["metrics"] = metrics
-    return paths, stats
-
-
-def _overlay(out_dir: Path, occupancy_png: Path, builder: TextureBuilder) -> Path:
-    """occupancy_texture.png: the texture pasted onto the occupancy picture's free cells."""
-    occ = cv2.imread(str(occupancy_png), cv2.IMREAD_COLOR)
-    if occ is None:
-        raise SlamError(f"cannot read {occupancy_png}")
-    info = json.loads((out_dir / "occupancy.json").read_text())
-    res_png = float(info["resolution"]) * (info["shape"][1] / occ.shape[1])
-    ox, oy = info["origin"]
-    rgb, mask, tex_origin = builder.texture.mean_image()
-    picture = occ[::-1, :, ::-1].copy()  # RGB, row 0 = lowest y, as paint_texture takes
-    free = picture.sum(axis=2) == 0  # free cells are black in occupancy.png
-    paint_texture(picture, np.array([ox, oy]), res_png, rgb, mask, tex_origin,
-                  builder.texture.resolution, where=free)  # fmt: skip
-    occ = np.ascontiguousarray(picture[::-1, :, ::-1])
-    path = out_dir / "occupancy_texture.png"
-    cv2.imwrite(str(path), occ)
-    return path
+    return paths, stats, (*builder.texture.mean_image(), builder.texture.resolution)
 
 
 def write_video_products(frames_dir: Path, out_dir: Path, fps: float) -> list[Path]:
@@ -146,21 +124,20 @@ def finish_run(
     frames_dir: Path | None,
     builder: TextureBuilder | None,
 ) -> list[Path]:
-    """Every artefact of a finished run in ``out_dir``: trajectories, map, summary (from
-    ``pipeline.write_artifacts``), then texture, video and preview, with their facts added
-    to ``summary.json``. ``frames_dir`` may lie inside ``out_dir`` (``slam run``) or not."""
-    from slam_core.pipeline import write_artifacts
-
-    paths = write_artifacts(result, dataset, params, out_dir, timings, odometry)
-    summary_path = out_dir / "summary.json"
-    summary = json.loads(summary_path.read_text())
+    """Every artefact of a finished run in ``out_dir``: texture, video and preview, the
+    Rerun recording when ``params.rerun``, then trajectories, map files and the summary
+    with all their facts (``artifacts.write_run_files``). ``frames_dir`` may lie inside
+    ``out_dir`` (``slam run``) or not."""
+    trajectory, grid, _ = result
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summary = summarise(result, dataset, params, timings, odometry)
+    timing = summary.setdefault("timings_s", {})
+    paths: list[Path] = []
+    texture = None
     if builder is not None:
-        tex_paths, tex_stats = write_texture_products(
-            out_dir, builder, dataset, result[0], out_dir / "occupancy.png"
-        )
+        tex_paths, tex_stats, texture = texture_products(out_dir, builder, dataset, trajectory)
         paths += tex_paths
         # Timings vary from run to run; they live with the others, the rest is reproducible.
-        timing = summary.setdefault("timings_s", {})
         timing["texture"] = tex_stats.pop("seconds")
         timing["texture_per_pair"] = tex_stats.pop("seconds_per_pair")
         summary["texture"] = tex_stats
@@ -174,6 +151,12 @@ def finish_run(
             "every_scans": params.frame_every,
             "video": [p.name for p in video],
         }
-        summary.setdefault("timings_s", {})["video"] = round(time.perf_counter() - began, 3)
-    summary_path.write_text(json.dumps(summary, indent=2))
-    return paths
+        timing["video"] = round(time.perf_counter() - began, 3)
+    dead_reckoning = Trajectory(trajectory.t_ns.copy(), odometry.interpolate(trajectory.t_ns))
+    if params.rerun:
+        began = time.perf_counter()
+        paths.append(
+            write_recording(out_dir / "run.rrd", dataset, trajectory, dead_reckoning, grid, params)
+        )
+        timing["rerun"] = round(time.perf_counter() - began, 3)
+    return write_run_files(out_dir, trajectory, dead_reckoning, grid, summary, texture) + paths

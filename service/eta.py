@@ -1,0 +1,33 @@
+"""The time a job has left, over all its stages."""
+
+from __future__ import annotations
+
+from typing import Any
+
+
+def eta_all_stages(job: dict[str, Any]) -> float | None:
+    """Seconds left: each stage's remaining share of its expected work, times this job's
+    speed on that stage.
+
+    Reads from the record: ``stages``, ``stage_weights`` (expected seconds of each stage,
+    from the dataset's facts), ``stage_progress`` (fraction done of each) and
+    ``stage_seconds`` (seconds spent on each). A stage that has made progress is timed at
+    its own measured rate; one not started yet at the job's rate so far (seconds spent
+    over expected seconds done), so a slow machine or a heavy setting scales it too.
+    """
+    weights: dict[str, float] = job.get("stage_weights") or {}
+    fractions: dict[str, float] = job.get("stage_progress") or {}
+    seconds: dict[str, float] = job.get("stage_seconds") or {}
+    stages: list[str] = job.get("stages") or list(weights)
+    expected_done = sum(weights.get(s, 0.0) * fractions.get(s, 0.0) for s in stages)
+    spent = sum(seconds.get(s, 0.0) for s in stages)
+    if expected_done <= 0.0 or spent <= 0.0:
+        return None
+    job_rate = spent / expected_done
+    left = 0.0
+    for stage in stages:
+        weight, fraction = weights.get(stage, 0.0), min(max(fractions.get(stage, 0.0), 0.0), 1.0)
+        measured = weight * fraction > 0.0 and seconds.get(stage, 0.0) > 0.0
+        rate = seconds[stage] / (weight * fraction) if measured else job_rate
+        left += weight * (1.0 - fraction) * rate
+    return round(left, 1)

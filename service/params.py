@@ -1,0 +1,40 @@
+"""The parameters a job runs with, and the expected work of its stages.
+
+``effective_params`` is the one place that turns a request's ``params`` into what the job
+record keeps and the worker runs: every field, after the defaults (a profile chosen from
+the dataset's facts would be applied here too).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from slam_core.config import RunParams
+
+# Expected seconds per unit of work on the reference machine (bench/bench_eta.py measures
+# them): the ETA scales them by the speed the job shows, so only their ratios matter.
+SECONDS_PER_SCAN_PER_100_PARTICLES = 1.0 / 900.0
+SECONDS_PER_PAIR = 1.0
+SECONDS_RENDER_BASE = 2.0
+SECONDS_PER_FRAME = 0.05
+
+
+def effective_params(params: RunParams) -> dict[str, Any]:
+    """Every field of the run parameters after defaults, as JSON values."""
+    return params.model_dump(mode="json")
+
+
+def stage_weights(params: RunParams, facts: dict[str, Any]) -> dict[str, float]:
+    """Expected seconds of each stage from the dataset's facts (scans, stereo pairs)."""
+    scans = int(facts.get("scans", 0)) // params.scan_stride
+    if params.max_scans is not None:
+        scans = min(scans, params.max_scans)
+    pairs = int(facts.get("images", 0)) if params.texture.enabled else 0
+    pairs = -(-pairs // params.texture.image_stride)
+    frames = scans // params.frame_every + 1 if params.frame_every > 0 else 0
+    slam = scans * SECONDS_PER_SCAN_PER_100_PARTICLES * max(params.particles, 10) / 100.0
+    return {
+        "slam": round(slam, 3),
+        "texture": round(pairs * SECONDS_PER_PAIR, 3),
+        "render": round(SECONDS_RENDER_BASE + frames * SECONDS_PER_FRAME, 3),
+    }
