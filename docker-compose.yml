@@ -2,7 +2,8 @@
 # API and a scalable pool of workers sharing one storage volume.
 #   docker compose up --wait                   # all healthy, API on ${SLAM_PORT:-8000}
 #   docker compose up --wait --scale worker=3  # more workers
-#   docker compose --profile monitoring up -d  # plus Flower on ${FLOWER_PORT:-5555}
+#   docker compose --profile monitoring up -d  # plus Flower on ${FLOWER_PORT:-5555} and
+#                                              # Prometheus on ${PROMETHEUS_PORT:-9090}
 # Settings come from the environment or a .env file beside this one (see .env.example).
 
 x-slam-env: &slam-env
@@ -89,6 +90,23 @@ services:
       redis:
         condition: service_healthy
 
+  prometheus:
+    build:
+      context: docker
+      dockerfile: prometheus.Dockerfile
+      args:
+        BASE_IMAGE: ${PYTHON_IMAGE:-python:3.11-slim-bookworm}
+    image: ${PROMETHEUS_IMAGE:-slam-service-prometheus:latest}
+    profiles: ["monitoring"]
+    ports:
+      - "${SLAM_BIND:-127.0.0.1}:${PROMETHEUS_PORT:-9090}:9090"
+    volumes:
+      - prometheus-data:/prometheus
+    depends_on:
+      api:
+        condition: service_healthy
+
 volumes:
   redis-data:
   storage:
+  prometheus-data:

@@ -4,16 +4,20 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-# System packages the tests start themselves (a real Redis server).
-if ! command -v redis-server >/dev/null; then
-    if [ "$(id -u)" = 0 ]; then
-        echo "== installing redis-server"
-        (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq redis-server) >/dev/null
-    else
-        echo "redis-server is missing: sudo apt-get install -y redis-server" >&2
-        exit 1
+# System packages the tests start themselves (a real Redis server, a headless Chromium
+# that loads /docs).
+for tool in redis-server:redis-server chromium:chromium; do
+    command=${tool%%:*} package=${tool##*:}
+    if ! command -v "$command" >/dev/null; then
+        if [ "$(id -u)" = 0 ]; then
+            echo "== installing $package"
+            (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "$package") >/dev/null
+        else
+            echo "$command is missing: sudo apt-get install -y $package" >&2
+            exit 1
+        fi
     fi
-fi
+done
 bash scripts/setup.sh
 
 # The compose tests need a Docker engine; in CI they are required, so set it up here.

@@ -243,10 +243,13 @@ class SlamClient:
         params: dict[str, Any] | None = None,
         *,
         chunk_scans: int | None = None,
+        webhook_url: str | None = None,
     ) -> dict[str, Any]:
         body: dict[str, Any] = {"dataset_id": dataset_id, "params": params or {}}
         if chunk_scans is not None:
             body["chunk_scans"] = chunk_scans
+        if webhook_url is not None:
+            body["webhook_url"] = webhook_url
         return dict(self._json("POST", "/v1/jobs", json=body))
 
     def jobs(self, state: str | None = None) -> list[dict[str, Any]]:
@@ -285,6 +288,12 @@ class SlamClient:
             time.sleep(poll_s)
 
     # --- artefacts -------------------------------------------------------------------------
+    def log(self, job_id: str, *, skip: int = 0, limit: int = 100) -> dict[str, Any]:
+        """A page of the job's log: ``{"data": [...], "count": all entries}``."""
+        return dict(
+            self._json("GET", f"/v1/jobs/{job_id}/log", params={"skip": skip, "limit": limit})
+        )
+
     def artifacts(self, job_id: str) -> list[dict[str, Any]]:
         return list(self._json("GET", f"/v1/jobs/{job_id}/artifacts")["data"])
 

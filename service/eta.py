@@ -31,3 +31,15 @@ def eta_all_stages(job: dict[str, Any]) -> float | None:
         rate = seconds[stage] / (weight * fraction) if measured else job_rate
         left += weight * (1.0 - fraction) * rate
     return round(left, 1)
+
+
+def stage_accounts(
+    job: dict[str, Any], stage: str, seconds: float, fraction: float
+) -> dict[str, dict[str, float]]:
+    """The record's ``stage_progress`` and ``stage_seconds`` after a step of ``stage`` that
+    took ``seconds`` and left the stage ``fraction`` done."""
+    progress = dict(job.get("stage_progress") or {})
+    spent = dict(job.get("stage_seconds") or {})
+    progress[stage] = round(min(max(fraction, 0.0), 1.0), 6)
+    spent[stage] = round(spent.get(stage, 0.0) + seconds, 3)
+    return {"stage_progress": progress, "stage_seconds": spent}

@@ -128,7 +128,10 @@ class JobStore:
         params: dict[str, Any],
         chunk_scans: int,
         stages: Iterable[str] = DEFAULT_STAGES,
+        **extra: Any,
     ) -> dict[str, Any]:
+        """A new queued job; ``extra`` fields (e.g. ``stage_weights``, ``webhook``) are
+        stored with it."""
         job_id = new_id("job")
         stamp = now_iso()
         record: dict[str, Any] = {
@@ -157,6 +160,7 @@ class JobStore:
             "finished_at": None,
             "error": None,
             "artifacts": [],
+            **extra,
         }
         pipe = self.r.pipeline()
         pipe.hset(self.key(job_id), mapping=_encode(record))
@@ -222,9 +226,13 @@ class JobStore:
     def log_chunk(self, job_id: str, entry: dict[str, Any]) -> None:
         self.r.rpush(self.chunk_log_key(job_id), json.dumps(entry))
 
-    def chunk_log(self, job_id: str) -> list[dict[str, Any]]:
-        raw = cast(list[str], self.r.lrange(self.chunk_log_key(job_id), 0, -1))
+    def chunk_log(self, job_id: str, start: int = 0, stop: int = -1) -> list[dict[str, Any]]:
+        """Entries ``start`` to ``stop`` (inclusive; -1: the last) of the chunk log."""
+        raw = cast(list[str], self.r.lrange(self.chunk_log_key(job_id), start, stop))
         return [json.loads(x) for x in raw]
+
+    def chunk_log_length(self, job_id: str) -> int:
+        return int(self.r.llen(self.chunk_log_key(job_id)))
 
     # --- the per-job lock --------------------------------------------------------------
     @staticmethod

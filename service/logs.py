@@ -18,6 +18,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 REQUEST_ID_HEADER = "X-Request-ID"
 _GOOD_ID = re.compile(r"^[A-Za-z0-9._:-]{1,128}$")
+_JOB_PATH = re.compile(r"^/v1/jobs/([A-Za-z0-9_-]{1,64})")
 log = structlog.get_logger("service.request")
 
 
@@ -84,6 +85,9 @@ class RequestIdMiddleware:
 
         structlog.contextvars.clear_contextvars()
         structlog.contextvars.bind_contextvars(request_id=request_id)
+        job = _JOB_PATH.match(str(scope.get("path", "")))
+        if job is not None:  # bound here: the route runs in a thread with a copy of these
+            structlog.contextvars.bind_contextvars(job_id=job.group(1))
         try:
             await self.app(scope, receive, send_with_id)
         finally:

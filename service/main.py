@@ -8,13 +8,17 @@ from contextlib import asynccontextmanager
 import redis
 from fastapi import FastAPI, Request, status
 from fastapi.responses import JSONResponse
+from fastapi_offline import FastAPIOffline
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from service.jobs_store import redis_client
+from service.logs import RequestIdMiddleware, configure_logging
+from service.metrics import instrument
 from service.queue import TaskQueue
 from service.routes import datasets, health, jobs
 from service.settings import Settings, get_settings
 from service.storage import Storage, StorageError
+from slam_core import __version__
 
 
 class HeaderLimitMiddleware:
@@ -65,9 +69,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             app.state.redis.close()
             app.state.redis_probe.close()
 
-    app = FastAPI(
+    configure_logging("api")
+    # Swagger UI and ReDoc from files in the fastapi-offline package: /docs works offline.
+    app = FastAPIOffline(
         title="SLAM batch service",
-        version="1.0.0",
+        version=__version__,
         description=(
             "Upload a driving log, run particle-filter SLAM on it in the background, "
             "download the map, trajectories and video. Authenticate with "
@@ -77,6 +83,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.dependency_overrides[get_settings] = lambda: settings
     app.add_middleware(HeaderLimitMiddleware, max_bytes=settings.max_header_bytes)
+    instrument(app, settings.redis_url, settings.queue_name)
+    app.add_middleware(RequestIdMiddleware)  # outermost: every answer carries X-Request-ID
 
     @app.exception_handler(StorageError)
     async def _storage_error(request: Request, exc: StorageError) -> JSONResponse:

@@ -19,6 +19,7 @@ class Message(BaseModel):
 
 class Health(BaseModel):
     status: str
+    version: str = Field(description="The service's version (as `slam --version`).")
     checks: dict[str, str] = Field(default_factory=dict)
 
 
@@ -56,7 +57,10 @@ class DatasetList(BaseModel):
 
 
 class UploadCreate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"name": "drive-2026-12-15", "size": 52428800}]},
+    )
 
     name: str = Field("dataset", min_length=1, max_length=200)
     size: int = Field(gt=0, description="Total bytes of the archive.")
@@ -77,13 +81,39 @@ class UploadPublic(BaseModel):
 
 # --- jobs --------------------------------------------------------------------------------
 class JobCreate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # The example is what "Try it out" in /docs sends: valid parameters (a generated one
+    # would set z_min = z_max = 0, which is refused); the dataset id is one to replace.
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {
+                    "dataset_id": "ds_0123456789abcdef",
+                    "params": {"particles": 100, "resolution": 0.2, "frame_every": 500},
+                }
+            ]
+        },
+    )
 
     dataset_id: str = Field(pattern=ID_PATTERN)
     params: RunParams = Field(default_factory=RunParams)
     chunk_scans: int | None = Field(
         None, ge=1, description="Scans per chunk task (server default when omitted)."
     )
+    webhook_url: str | None = Field(
+        None,
+        max_length=2000,
+        description="Called (POST, the job record, signed) when the job ends; its host must "
+        "be in the server's SLAM_WEBHOOK_ALLOWED_HOSTS.",
+    )
+
+
+class WebhookStatus(BaseModel):
+    url: str
+    state: str = Field(description="pending, delivered or failed (after the last attempt).")
+    attempts: int
+    last_status: int | None = None
+    last_error: str | None = None
 
 
 class JobPublic(BaseModel):
@@ -104,7 +134,8 @@ class JobPublic(BaseModel):
     finished_at: datetime | None
     eta_s: float | None = Field(description="Estimated seconds left.")
     error: str | None
-    params: dict[str, Any]
+    params: dict[str, Any] = Field(description="Every run parameter, after the defaults.")
+    webhook: WebhookStatus | None = None
 
 
 class JobList(BaseModel):
@@ -122,3 +153,18 @@ class ArtifactPublic(BaseModel):
 class ArtifactList(BaseModel):
     data: list[ArtifactPublic]
     count: int
+
+
+class JobLogEntry(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    step: int
+    stage: str
+    worker: str
+    seconds: float
+    at: datetime
+
+
+class JobLog(BaseModel):
+    data: list[JobLogEntry]
+    count: int = Field(description="All entries, not only this page.")

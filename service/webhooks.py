@@ -1,5 +1,6 @@
-"""Job notifications: a signed POST of the job record to the client's ``webhook_url`` when
-the job ends (succeeded, failed or canceled).
+"""Job notifications: a signed POST of the job record (as ``GET /v1/jobs/{id}``, plus its
+``artifacts``) to the client's ``webhook_url`` when the job ends (succeeded, failed or
+canceled).
 
 Only hosts in ``SLAM_WEBHOOK_ALLOWED_HOSTS`` are called (checked when the job is created
 and again before each call), so a job cannot make the service send requests to arbitrary
@@ -23,6 +24,11 @@ from urllib.parse import urlsplit
 
 import httpx
 
+from service.deps import owner_of
+from service.jobs_store import JobStore
+from service.metrics import record_finished
+from service.models import JobPublic
+from service.queue import TaskQueue
 from service.settings import Settings
 from slam_core import __version__
 
@@ -82,3 +88,41 @@ def deliver(url: str, record: dict[str, Any], secret: str, timeout_s: float) -> 
     }
     with httpx.Client(timeout=timeout_s, follow_redirects=False) as client:
         return client.post(url, content=body, headers=headers).status_code
+
+
+def job_finished(jobs: JobStore, queue: TaskQueue, job_id: str, state: str) -> None:
+    """A job reached ``state`` (terminal): count it, and send its webhook task if it has one."""
+    record_finished(jobs.r, state)
+    job = jobs.get(job_id)
+    if job is not None and job.get("webhook"):
+        queue.send_webhook(job_id)
+
+
+def send_webhook(
+    jobs: JobStore, queue: TaskQueue, settings: Settings, job_id: str, attempt: int
+) -> str:
+    """Attempt ``attempt`` at calling a job's webhook; schedules the next one on failure.
+    Returns what happened (for the worker's log)."""
+    job = jobs.get(job_id)
+    if job is None or not job.get("webhook"):
+        return "no-webhook"
+    hook = dict(job["webhook"])
+    url = str(hook["url"])
+    key = next((k for k in settings.api_keys if owner_of(k) == job["owner"]), None)
+    problem = refusal(url, settings) or (None if key else "the job's API key is not configured")
+    status, error = None, problem
+    if problem is None and key is not None:
+        try:
+            record = JobPublic.model_validate(job).model_dump(mode="json")
+            record["artifacts"] = job.get("artifacts") or []  # names, sizes, SHA-256
+            status = deliver(url, record, webhook_secret(key), settings.webhook_timeout_s)
+            error = None if 200 <= status < 300 else f"HTTP {status}"
+        except httpx.HTTPError as exc:
+            error = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+    retry = error is not None and problem is None and attempt < settings.webhook_max_attempts
+    hook.update(attempts=attempt, last_status=status, last_error=error)
+    hook["state"] = "delivered" if error is None else ("pending" if retry else "failed")
+    jobs.update(job_id, webhook=hook, updated_at=job["updated_at"])
+    if retry:
+        queue.send_webhook(job_id, attempt + 1, countdown=backoff_s(attempt, settings))
+    return str(hook["state"])

@@ -5,4 +5,6 @@ file reading and writing in ``slam_core.io``; the drive generator in ``slam_core
 the command line in ``slam_core.cli``.
 """
 
-__version__ = "0.1.0"
+# The one version string: the package (pyproject reads it), `slam --version`, the OpenAPI
+# document and /healthz.
+__version__ = "0.2.0"

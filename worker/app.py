@@ -11,9 +11,10 @@ from __future__ import annotations
 from typing import Any
 
 from celery import Celery
-from celery.signals import worker_ready
+from celery.signals import setup_logging, worker_ready
 
 from service.jobs_store import JobStore, redis_client
+from service.logs import configure_logging
 from service.queue import TaskQueue, celery_config
 from service.settings import Settings, get_settings
 from service.storage import Storage
@@ -35,6 +36,12 @@ def make_celery(settings: Settings) -> Celery:
 
 
 celery_app = make_celery(get_settings())
+
+
+@setup_logging.connect
+def _json_logs(**_: Any) -> None:
+    """JSON lines (service.logs) instead of Celery's own log setup."""
+    configure_logging("worker")
 
 
 @worker_ready.connect

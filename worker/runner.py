@@ -25,6 +25,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from service.eta import eta_all_stages, stage_accounts
 from service.jobs_store import (
     TERMINAL_STATES,
     JobState,
@@ -33,9 +34,11 @@ from service.jobs_store import (
     overall_progress,
     redis_client,
 )
+from service.metrics import record_step
 from service.queue import TaskQueue
 from service.settings import Settings, get_settings
 from service.storage import Storage
+from service.webhooks import job_finished
 
 log = logging.getLogger(__name__)
 
@@ -143,6 +146,8 @@ def advance_job(
     # of this step then sends the successor (see ``_advance_locked``).
     if successor is not None:
         _send(ctx, job_id, *successor)
+    if outcome in ("succeeded", "failed", "canceled"):
+        job_finished(ctx.jobs, ctx.queue, job_id, outcome)
     return outcome
 
 
@@ -220,6 +225,11 @@ def _advance_locked(
     fields = dict(result.fields)
     compute_s = float(job["compute_s"]) + elapsed
     fields.update(steps_done=step + 1, compute_s=compute_s)
+    fields.update(
+        stage_accounts(job, stage, elapsed, 1.0 if result.stage_done else result.stage_fraction)
+    )
+    scans = int(fields.get("scans_done", job["scans_done"]) or 0) - int(job["scans_done"] or 0)
+    record_step(jobs.r, stage, elapsed, scans)
     next_stage = stage
     if result.stage_done:
         i = stages.index(stage)
@@ -240,7 +250,7 @@ def _advance_locked(
     fraction = 0.0 if next_stage != stage else result.stage_fraction
     fields["stage"] = next_stage
     fields["progress"] = overall_progress(stages, next_stage, fraction)
-    fields["eta_s"] = _eta(job, fields, compute_s)
+    fields["eta_s"] = eta_all_stages({**job, **fields})
     jobs.update(job_id, **fields)
     _log_step(ctx, job_id, step, stage, elapsed)
 
@@ -252,16 +262,6 @@ def _advance_locked(
         _cancel(ctx, latest)
         return "canceled", None
     return "advanced", (next_stage, step + 1)
-
-
-def _eta(job: dict[str, Any], fields: dict[str, Any], compute_s: float) -> float | None:
-    done = fields.get("scans_done", job.get("scans_done")) or 0
-    total = fields.get("scans_total", job.get("scans_total"))
-    if not total or not done:
-        return None
-    per_scan = compute_s / done
-    # The render stage takes about as long as a chunk; count one more.
-    return round(per_scan * (total - done) + per_scan * min(total, job["chunk_scans"]), 1)
 
 
 def _log_step(ctx: WorkerContext, job_id: str, step: int, stage: str, elapsed: float) -> None:

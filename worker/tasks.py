@@ -5,9 +5,11 @@ from __future__ import annotations
 import logging
 
 import redis
+import structlog
 from celery import Task
 
-from service.queue import RENDER, RUN_CHUNK, TEXTURE_CHUNK
+from service.queue import RENDER, RUN_CHUNK, TEXTURE_CHUNK, WEBHOOK
+from service.webhooks import send_webhook
 from worker.app import celery_app
 from worker.runner import LockBusy, LockLost, advance_job, context_from_settings
 
@@ -16,6 +18,8 @@ log = logging.getLogger(__name__)
 
 def _advance(task: Task, job_id: str, step: int, stage: str) -> str:
     ctx = context_from_settings(task.app)
+    structlog.contextvars.clear_contextvars()
+    structlog.contextvars.bind_contextvars(job_id=job_id, step=step, stage=stage)
     try:
         return advance_job(ctx, job_id, step, expected_stage=stage)
     except LockBusy:
@@ -47,3 +51,13 @@ def texture_chunk(self: Task, job_id: str, step: int) -> str:
 def render(self: Task, job_id: str, step: int) -> str:
     """Write the artefacts of the finished run."""
     return _advance(self, job_id, step, "render")
+
+
+@celery_app.task(name=WEBHOOK, bind=True, max_retries=None)
+def webhook(self: Task, job_id: str, attempt: int = 1) -> str:
+    """Call a finished job's webhook once; a failure schedules the next attempt."""
+    ctx = context_from_settings(self.app)
+    structlog.contextvars.bind_contextvars(job_id=job_id, task="webhook", attempt=attempt)
+    outcome = send_webhook(ctx.jobs, ctx.queue, ctx.settings, job_id, attempt)
+    log.info("job %s: webhook attempt %s: %s", job_id, attempt, outcome)
+    return outcome

@@ -8,13 +8,14 @@ from fastapi.responses import JSONResponse
 
 from service.deps import StorageDep
 from service.models import Health
+from slam_core import __version__
 
 router = APIRouter(tags=["health"])
 
 
 @router.get("/healthz", response_model=Health, summary="The API process is up")
 def healthz() -> Health:
-    return Health(status="ok")
+    return Health(status="ok", version=__version__)
 
 
 @router.get(
@@ -33,5 +34,5 @@ def readyz(request: Request, storage: StorageDep) -> JSONResponse:
         checks["redis"] = f"unreachable: {exc}"
     checks["storage"] = "ok" if storage.is_reachable() else "not writable"
     ready = all(v == "ok" for v in checks.values())
-    body = Health(status="ready" if ready else "not ready", checks=checks)
+    body = Health(status="ready" if ready else "not ready", version=__version__, checks=checks)
     return JSONResponse(body.model_dump(), status_code=200 if ready else 503)

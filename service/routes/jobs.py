@@ -4,10 +4,12 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
+import structlog
 from fastapi import APIRouter, HTTPException, Query, Response, status
 from fastapi import Path as PathParam
-from fastapi.responses import FileResponse
+from fastapi.responses import FileResponse, StreamingResponse
 
+from service import webhooks
 from service.deps import (
     CurrentOwner,
     DatasetStoreDep,
@@ -23,10 +25,14 @@ from service.models import (
     ArtifactPublic,
     JobCreate,
     JobList,
+    JobLog,
+    JobLogEntry,
     JobPublic,
     Message,
 )
+from service.params import effective_params, stage_weights
 from service.storage import is_safe_name
+from service.zipstream import zip_stream
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
@@ -77,14 +83,21 @@ def create_job(
     refusal = body.params.loop_closure_refusal(int(dataset.get("facts", {}).get("scans", 0)))
     if refusal is not None:  # the worker would refuse it too, but only after queueing
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"params.{refusal}")
+    webhook = None
+    if body.webhook_url is not None:
+        problem = webhooks.refusal(body.webhook_url, settings)
+        if problem is not None:
+            raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, problem)
+        webhook = {"url": body.webhook_url, "state": "pending", "attempts": 0}
     job = jobs.create(
         owner=owner,
         dataset_id=body.dataset_id,
-        # Only what the client set: defaults are the worker's, so a job queued before an
-        # upgrade that renames or drops a default still runs.
-        params=body.params.model_dump(mode="json", exclude_unset=True),
+        params=effective_params(body.params),
         chunk_scans=chunk_scans,
+        stage_weights=stage_weights(body.params, dataset.get("facts", {})),
+        webhook=webhook,
     )
+    structlog.contextvars.bind_contextvars(job_id=job["id"])
     queue.send_step(job["stages"][0], job["id"], 0)
     return _public(job)
 
@@ -115,7 +128,7 @@ def get_job(job_id: JobId, owner: CurrentOwner, jobs: JobStoreDep) -> JobPublic:
     summary="Cancel a job (a running one stops after its current chunk)",
 )
 def cancel_job(
-    job_id: JobId, owner: CurrentOwner, settings: SettingsDep, jobs: JobStoreDep
+    job_id: JobId, owner: CurrentOwner, settings: SettingsDep, jobs: JobStoreDep, queue: QueueDep
 ) -> JobPublic:
     job = _owned(jobs, job_id, owner)
     if job["state"] in TERMINAL_STATES:
@@ -130,6 +143,8 @@ def cancel_job(
             if current is not None and current["state"] == JobState.queued:
                 stamp = now_iso()
                 jobs.update(job_id, state=JobState.canceled.value, finished_at=stamp, eta_s=None)
+                if current.get("webhook"):
+                    queue.send_webhook(job_id)
         finally:
             jobs.release_lock(job_id, token)
     return _public(_owned(jobs, job_id, owner))
@@ -167,6 +182,55 @@ def list_artifacts(job_id: JobId, owner: CurrentOwner, jobs: JobStoreDep) -> Art
     return ArtifactList(data=data, count=len(data))
 
 
+@router.get(
+    "/{job_id}/artifacts.zip",
+    responses={
+        **_ERRORS,
+        200: {"content": {"application/zip": {}}, "description": "Every artefact in one zip"},
+    },
+    response_class=StreamingResponse,
+    summary="Download every artefact of a job as one zip (stored, streamed as it is built)",
+)
+def get_artifacts_zip(
+    job_id: JobId, owner: CurrentOwner, jobs: JobStoreDep, storage: StorageDep
+) -> StreamingResponse:
+    job = _owned(jobs, job_id, owner)
+    names = [a["name"] for a in job.get("artifacts") or []]
+    paths = [storage.artifact_path(job_id, n) for n in names]
+    if not names or not all(p.is_file() for p in paths):
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"job {job_id} has no artifacts yet")
+    return StreamingResponse(
+        zip_stream(paths),
+        media_type="application/zip",
+        headers={"Content-Disposition": f'attachment; filename="{job_id}.zip"'},
+    )
+
+
+@router.get(
+    "/{job_id}/log",
+    response_model=JobLog,
+    responses=_ERRORS,
+    summary="The job's log: one entry per committed step (stage, worker, seconds), paged",
+)
+def get_job_log(
+    job_id: JobId,
+    owner: CurrentOwner,
+    jobs: JobStoreDep,
+    skip: Annotated[int, Query(ge=0, description="Leave out the first `skip` entries.")] = 0,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+) -> JobLog:
+    _owned(jobs, job_id, owner)
+    entries = jobs.chunk_log(job_id, skip, skip + limit - 1)
+    data = [JobLogEntry.model_validate(e) for e in entries]
+    return JobLog(data=data, count=jobs.chunk_log_length(job_id))
+
+
+@router.head(
+    "/{job_id}/artifacts/{name}",
+    responses={**_ERRORS, 200: {"description": "Size and type of the artefact, no body"}},
+    response_class=FileResponse,
+    summary="An artefact's size and type without its body",
+)
 @router.get(
     "/{job_id}/artifacts/{name}",
     responses={

@@ -72,6 +72,8 @@ def service_env(
             "SLAM_LOCK_TTL_S": "6",
             "SLAM_SWEEP_INTERVAL_S": "1",
             "SLAM_STALL_AFTER_S": "15",
+            "SLAM_WEBHOOK_ALLOWED_HOSTS": "127.0.0.1",
+            "SLAM_WEBHOOK_BACKOFF_S": "0.5",
             "TMPDIR": str(tmp),
             "PYTHONUNBUFFERED": "1",
         }

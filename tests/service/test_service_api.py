@@ -79,10 +79,21 @@ def storage_snapshot(storage_root: Path, service_env: dict[str, str]) -> Iterato
 
 # --- health, docs, access -------------------------------------------------------------------
 def test_health_ready_and_docs(api_url: str) -> None:
-    assert httpx.get(f"{api_url}/healthz").json()["status"] == "ok"
+    from slam_core import __version__
+
+    assert httpx.get(f"{api_url}/healthz").json() == {
+        "status": "ok",
+        "version": __version__,
+        "checks": {},
+    }
     ready = httpx.get(f"{api_url}/readyz").json()
-    assert ready == {"status": "ready", "checks": {"redis": "ok", "storage": "ok"}}
+    assert ready == {
+        "status": "ready",
+        "version": __version__,
+        "checks": {"redis": "ok", "storage": "ok"},
+    }
     schema = httpx.get(f"{api_url}/openapi.json").json()
+    assert schema["info"]["version"] == __version__
     assert "/v1/jobs/{job_id}/artifacts/{name}" in schema["paths"]
     assert httpx.get(f"{api_url}/docs").status_code == 200
 

@@ -256,7 +256,11 @@ def test_texture_stage_in_chunks_matches_an_uninterrupted_run(
         "slam.mp4",
         "frames.zip",
     } <= names
-    for name in ("texture.npy", "texture.png", "occupancy.npy", "trajectory.tum", "slam.mp4"):
+    for name in (
+        "texture.npy", "texture.png", "occupancy.npy", "trajectory.tum", "slam.mp4",
+        "occupancy.png", "occupancy_texture.png", "map.pgm", "map.yaml", "trajectory.kitti",
+        "points.ply",
+    ):  # fmt: skip
         assert sha256_file(ctx.storage.artifact_path(job["id"], name)) == sha256_file(
             reference / name
         ), name
