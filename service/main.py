@@ -8,14 +8,18 @@ from contextlib import asynccontextmanager
 import redis
 from fastapi import FastAPI, status
 from fastapi.responses import JSONResponse
+from fastapi_offline import FastAPIOffline
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from service.errors import install_error_handlers
 from service.jobs_store import api_redis_client
+from service.logs import RequestIdMiddleware, configure_logging
+from service.metrics import instrument
 from service.queue import TaskQueue
 from service.routes import datasets, health, jobs
 from service.settings import Settings, get_settings
 from service.storage import Storage
+from slam_core import __version__
 
 
 class HeaderLimitMiddleware:
@@ -66,9 +70,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             app.state.redis.close()
             app.state.redis_probe.close()
 
-    app = FastAPI(
+    configure_logging("api")
+    # Swagger UI and ReDoc from files in the fastapi-offline package: /docs works offline.
+    app = FastAPIOffline(
         title="SLAM batch service",
-        version="1.0.0",
+        version=__version__,
         description=(
             "Upload a driving log, run particle-filter SLAM on it in the background, "
             "download the map, trajectories and video. Authenticate with "
@@ -78,8 +84,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.dependency_overrides[get_settings] = lambda: settings
     app.add_middleware(HeaderLimitMiddleware, max_bytes=settings.max_header_bytes)
-
+    instrument(app, settings.redis_url, settings.queue_name)
     install_error_handlers(app, settings)
+    # outermost: every answer carries X-Request-ID, the 500s of the catch-all included
+    app.add_middleware(RequestIdMiddleware)
 
     app.include_router(health.router)
     app.include_router(datasets.router)
