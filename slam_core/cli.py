@@ -250,9 +250,12 @@ def cmd_deadreckon(args: argparse.Namespace) -> int:
 
 def cmd_eval(args: argparse.Namespace) -> int:
     from slam_core.io.tum import read_tum
-    from slam_core.metrics import trajectory_error
+    from slam_core.metrics import relative_pose_error_if_long, trajectory_error
 
-    result = trajectory_error(read_tum(Path(args.estimate)), read_tum(Path(args.reference)))
+    estimate, reference = read_tum(Path(args.estimate)), read_tum(Path(args.reference))
+    result = trajectory_error(estimate, reference)
+    rpe = relative_pose_error_if_long(estimate, reference, args.delta)
+    result["rpe"] = rpe
     if args.json:
         _print_json(result)
         return 0
@@ -264,6 +267,13 @@ def cmd_eval(args: argparse.Namespace) -> int:
         print(
             f"ATE {label:>13}: rmse {stats['rmse']:.3f} m  mean {stats['mean']:.3f} m  "
             f"max {stats['max']:.3f} m"
+        )
+    if rpe is None:
+        print(f"RPE: the reference travels less than {args.delta:g} m")
+    else:
+        print(
+            f"RPE per {args.delta:g} m: translation {rpe['translation_pct']:.3f} %  "
+            f"rotation {rpe['rotation_deg_per_100m']:.4f} deg/100 m  ({rpe['pairs']} pairs)"
         )
     return 0
 
@@ -396,6 +406,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("estimate")
     p.add_argument("reference")
     p.add_argument("--json", action="store_true")
+    p.add_argument(
+        "--delta", type=float, default=100.0, metavar="M", help="RPE pair spacing (default 100 m)"
+    )
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("convert", help="write another log format in the dataset layout")

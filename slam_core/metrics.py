@@ -125,3 +125,14 @@ def relative_pose_error(
         "translation_rmse_m": float(np.sqrt(np.mean(trans**2))),
         "rotation_rmse_deg": float(np.sqrt(np.mean(rot_deg**2))),
     }
+
+
+def relative_pose_error_if_long(
+    estimate: Trajectory, reference: Trajectory, delta_m: float = 100.0
+) -> dict[str, float | int] | None:
+    """:func:`relative_pose_error`, or None when the reference travels less than one
+    ``delta_m`` over the estimate's span (a short or standing log has no such figure)."""
+    try:
+        return relative_pose_error(estimate, reference, delta_m)
+    except GeometryError:
+        return None

@@ -9,8 +9,10 @@ from typing import Any
 from slam_core.config import RunParams
 from slam_core.grid import TiledGrid
 from slam_core.io.dataset import Dataset, dataset_facts
-from slam_core.metrics import trajectory_error
+from slam_core.metrics import relative_pose_error_if_long, trajectory_error
 from slam_core.trajectory import Trajectory
+
+RPE_DELTA_M = 100.0  # m, KITTI's shortest segment
 
 EngineResult = tuple[Trajectory, TiledGrid, dict[str, Any]]
 
@@ -61,6 +63,9 @@ def summarise(
     if gt is not None and len(traj) >= 2:
         slam_err = trajectory_error(traj, gt, align=True)
         dr_err = trajectory_error(dr, gt, align=True)
+        # relative pose error per 100 m (KITTI / evo), beside the absolute errors
+        slam_err["rpe_100m"] = relative_pose_error_if_long(traj, gt, RPE_DELTA_M)
+        dr_err["rpe_100m"] = relative_pose_error_if_long(dr, gt, RPE_DELTA_M)
         summary["trajectory_error"] = {"slam": slam_err, "dead_reckoning": dr_err}
         s_rmse = slam_err["aligned"]["rmse"]  # type: ignore[index]
         d_rmse = dr_err["aligned"]["rmse"]  # type: ignore[index]

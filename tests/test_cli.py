@@ -48,6 +48,24 @@ def test_eval_prints_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
     result = json.loads(capsys.readouterr().out)
     assert result["raw"]["rmse"] == pytest.approx(0.5)
     assert result["aligned"]["rmse"] == pytest.approx(0.0, abs=1e-6)
+    assert result["rpe"] is None  # 99 m of path: shorter than one 100 m pair
+
+
+def test_eval_reports_relative_pose_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # 400 m straight; the estimate runs 1 % long: 1 m per 100 m, whatever the alignment
+    t = 10**18 + np.arange(401, dtype=np.int64) * 10**8
+    x = np.arange(401.0)
+    ref = Trajectory(t, np.column_stack([x, np.zeros(401), np.zeros(401)]))
+    est = Trajectory(t, np.column_stack([1.01 * x, np.zeros(401), np.zeros(401)]))
+    write_tum(tmp_path / "ref.tum", ref)
+    write_tum(tmp_path / "est.tum", est)
+    assert main(["eval", str(tmp_path / "est.tum"), str(tmp_path / "ref.tum"), "--json"]) == 0
+    rpe = json.loads(capsys.readouterr().out)["rpe"]
+    assert rpe["translation_pct"] == pytest.approx(1.0, abs=1e-6) and rpe["pairs"] >= 3
+    assert main(["eval", str(tmp_path / "est.tum"), str(tmp_path / "ref.tum")]) == 0
+    assert "RPE per 100 m: translation 1.000 %" in capsys.readouterr().out
 
 
 def test_bad_dataset_is_a_clear_error_not_a_traceback(small_dataset: Path) -> None:
