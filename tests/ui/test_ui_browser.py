@@ -305,7 +305,7 @@ def test_validation_error_names_file_and_line(
 
 
 def test_second_key_sees_nothing_of_the_first(
-    browser: Any, api_url: str, alice_dataset: dict[str, Any]
+    browser: Any, api_url: str, alice_dataset: dict[str, Any], ui_root: Path
 ) -> None:
     with SlamClient(api_url, ALICE) as alice:
         job = alice.create_job(alice_dataset["id"], {"particles": 20, "max_scans": 50})
@@ -337,3 +337,9 @@ def test_second_key_sees_nothing_of_the_first(
     shot(page, "09-second-key")
     watch.assert_clean(BOB)
     context.close()
+    # Nor did any key reach the server's or the worker's log.
+    logs = sorted(ui_root.glob("*.log"))
+    assert [p.name for p in logs if p.name == "uvicorn.log"], logs
+    for log in logs:
+        text = log.read_text(errors="replace")
+        assert ALICE not in text and BOB not in text, f"a key is in {log.name}"
