@@ -23,7 +23,7 @@ from starlette.concurrency import run_in_threadpool
 
 from service.deps import CurrentOwner, JobStoreDep
 from service.jobs_store import TERMINAL_STATES
-from service.models import ID_PATTERN, JobPublic, Message
+from service.models import ID_PATTERN, JobPublic
 
 POLL_INTERVAL_S = 0.5
 STREAM_MAX_S = 60.0
@@ -45,7 +45,14 @@ def owned_job(job_id: JobId, owner: CurrentOwner, jobs: JobStoreDep) -> dict[str
 @router.get(
     "/{job_id}/events",
     response_class=EventSourceResponse,
-    responses={401: {"model": Message}, 404: {"model": Message}},
+    # Errors are JSON (the stream's media type is only for 200).
+    responses={
+        code: {
+            "description": what,
+            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/Message"}}},
+        }
+        for code, what in ((401, "No key, or a wrong one"), (404, "No such job of this key"))
+    },
     summary="Follow a job: server-sent events with its record whenever it changes",
     description=(
         "`event: job` carries the job record (as `GET /v1/jobs/{id}`) each time it changes; "
