@@ -60,8 +60,7 @@ export function followJob(jobId, { onJob, onProblem = () => {} }) {
         if (!response.ok) throw await errorOf(response);
         onProblem(null);
         failures = 0;
-        let ended = false;
-        ended = await readEvents(response, (type, data) => {
+        const ended = await readEvents(response, (type, data) => {
           if (type === 'job') onJob(data);
         });
         if (ended) return 'done';
