@@ -21,6 +21,8 @@ import redis
 from redis.backoff import ExponentialBackoff
 from redis.retry import Retry
 
+from service.stage_table import BY_NAME, DEFAULT_STAGES
+
 
 class JobState(StrEnum):
     queued = "queued"
@@ -33,11 +35,6 @@ class JobState(StrEnum):
 ACTIVE_SET = "slam:jobs:active"
 ACTIVE_STATES = frozenset({JobState.queued, JobState.running})
 TERMINAL_STATES = frozenset({JobState.succeeded, JobState.failed, JobState.canceled})
-
-# The stages of a job, in order, and their share of the progress bar. A stage joins by
-# adding its name here and a step function in worker.stages.
-DEFAULT_STAGES: tuple[str, ...] = ("slam", "texture", "render")
-STAGE_WEIGHTS: dict[str, float] = {"slam": 0.7, "texture": 0.2, "render": 0.1}
 
 
 def now_iso() -> str:
@@ -149,7 +146,10 @@ class JobStore:
             "steps_done": 0,
             "stage_step0": 0,
             "enqueued_step": 0,
+            "parts_total": 0,
+            "parts_done": 0,
             "compute_s": 0.0,
+            "timings_s": {},
             "eta_s": None,
             "created_at": stamp,
             "started_at": None,
@@ -189,8 +189,8 @@ class JobStore:
     def forget_active(self, job_id: str) -> None:
         self.r.srem(ACTIVE_SET, job_id)
 
-    def raise_counter(self, job_id: str, name: str, value: int) -> None:
-        """Set an integer field to ``value`` unless it is already larger."""
+    def raise_counter(self, job_id: str, name: str, value: float) -> None:
+        """Set a numeric field to ``value`` unless it is already larger."""
         self.r.eval(_RAISE, 1, self.key(job_id), name, value)
 
     def for_owner(self, owner: str, state: str | None = None) -> list[dict[str, Any]]:
@@ -208,7 +208,7 @@ class JobStore:
 
     def delete(self, job: dict[str, Any]) -> None:
         pipe = self.r.pipeline()
-        pipe.delete(self.key(job["id"]), self.chunk_log_key(job["id"]))
+        pipe.delete(self.key(job["id"]), self.chunk_log_key(job["id"]), self.parts_key(job["id"]))
         pipe.zrem(self.owner_index(job["owner"]), job["id"])
         pipe.srem(self.dataset_index(job["dataset_id"]), job["id"])
         pipe.srem(ACTIVE_SET, job["id"])
@@ -225,6 +225,21 @@ class JobStore:
     def chunk_log(self, job_id: str) -> list[dict[str, Any]]:
         raw = cast(list[str], self.r.lrange(self.chunk_log_key(job_id), 0, -1))
         return [json.loads(x) for x in raw]
+
+    # --- the done markers of a fanned-out stage's parts ----------------------------------
+    @staticmethod
+    def parts_key(job_id: str) -> str:
+        return f"slam:job:{job_id}:parts"
+
+    def mark_part_done(self, job_id: str, part: int) -> bool:
+        """Record part ``part`` as done; False when it already was (a duplicate)."""
+        return bool(self.r.sadd(self.parts_key(job_id), part))
+
+    def parts_done(self, job_id: str) -> set[int]:
+        return {int(p) for p in cast(set[str], self.r.smembers(self.parts_key(job_id)))}
+
+    def clear_parts(self, job_id: str) -> None:
+        self.r.delete(self.parts_key(job_id))
 
     # --- the per-job lock --------------------------------------------------------------
     @staticmethod
@@ -250,8 +265,8 @@ class JobStore:
 
 
 def overall_progress(stages: list[str], stage: str | None, stage_fraction: float) -> float:
-    """Percent done over all stages, each weighted by ``STAGE_WEIGHTS``."""
-    weights = [STAGE_WEIGHTS.get(s, 0.05) for s in stages]
+    """Percent done over all stages, each weighted by its row of the stage table."""
+    weights = [BY_NAME[s].weight if s in BY_NAME else 0.05 for s in stages]
     total = sum(weights) or 1.0
     if stage is None or stage not in stages:
         return 0.0

@@ -10,13 +10,7 @@ from typing import Any
 from celery import Celery
 
 from service.settings import Settings
-
-# Task names, shared by the API (which sends) and worker.tasks (which registers them).
-RUN_CHUNK = "slam.run_chunk"
-RENDER = "slam.render"
-TEXTURE_CHUNK = "slam.texture_chunk"
-
-STAGE_TASKS: dict[str, str] = {"slam": RUN_CHUNK, "texture": TEXTURE_CHUNK, "render": RENDER}
+from service.stage_table import STAGE_TASKS
 
 
 def celery_config(settings: Settings) -> dict[str, Any]:

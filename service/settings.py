@@ -83,6 +83,9 @@ class Settings(BaseSettings):
         ),
     )
     queue_name: str = Field(default="slam", description="Celery queue of the chunk tasks.")
+    texture_part_pairs: int = Field(
+        default=25, gt=0, description="Stereo pairs per texture part (parts run in parallel)."
+    )
 
     @field_validator("api_keys", mode="before")
     @classmethod

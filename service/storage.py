@@ -4,7 +4,8 @@ Layout under the root::
 
     uploads/<upload_id>.part          archive bytes while they arrive
     datasets/<dataset_id>/data/       the unpacked, validated dataset
-    jobs/<job_id>/checkpoints/        engine state (.npz) after each chunk: written, then renamed
+    jobs/<job_id>/checkpoints/        engine state (.npz) after each chunk, the final result,
+                                      the texture plan and parts: written, then renamed
     jobs/<job_id>/artifacts/          finished outputs
     jobs/<job_id>/preview.png         the map so far, rewritten after each chunk
     tmp/                              half-made things; renamed into place or removed
@@ -94,15 +95,6 @@ class Storage:
             return None
         found = sorted(p for p in folder.glob("state-*.npz") if p.is_file())
         return found[-1] if found else None
-
-    def texture_checkpoint(self, job_id: str) -> Path | None:
-        """The newest texture-stage checkpoint of a job, if any."""
-        folder = self.checkpoint_dir(job_id)
-        found = sorted(folder.glob("texture-*.npz")) if folder.is_dir() else []
-        return found[-1] if found else None
-
-    def texture_checkpoint_path(self, job_id: str, pairs_done: int) -> Path:
-        return self.checkpoint_dir(job_id) / f"texture-{pairs_done:07d}.npz"
 
     def frames_dir(self, job_id: str) -> Path:
         """Frames written while the job's SLAM stage runs (zipped into the artefacts)."""

@@ -63,8 +63,9 @@ def summarise(
     """summary.json: parameters, dataset facts, timings, filter statistics, errors."""
     traj, grid, stats = result
     dr = Trajectory(traj.t_ns.copy(), odometry.interpolate(traj.t_ns))
-    engine_s = timings.get("engine", 0.0)
-    total_s = sum(timings.values())
+    engine_s = timings.get("engine", 0.0)  # the filter alone
+    # Wall-clock spans of fanned-out stages (``*_wall``) overlap the others: not summed.
+    total_s = sum(v for k, v in timings.items() if not k.endswith("_wall"))
     summary: dict[str, Any] = {
         "params": params.model_dump(),
         "dataset": dataset_facts(dataset),
@@ -141,11 +142,17 @@ def run_slam(
         total=engine.n_scans, unit="scan", disable=not progress, desc="slam", smoothing=0.05
     ) as bar:
         run_with_frames(
-            engine, None, frames, params.frame_every, params.frame_max_side, progress=bar.update
+            engine,
+            None,
+            frames,
+            params.frame_every,
+            params.frame_max_side,
+            progress=bar.update,
+            timings=timings,
         )
     t3 = time.perf_counter()
-    timings["engine"] = t3 - t2
     result = final_result(engine, params)
+    timings["backend"] = time.perf_counter() - t3
     builder = new_texture_builder(dataset, result[0], params.texture)
     if builder is not None:
         with tqdm(total=builder.total, unit="pair", disable=not progress, desc="texture") as bar:
@@ -153,5 +160,4 @@ def run_slam(
     paths = finish_run(out, result, dataset, params, timings, odometry, frames, builder)
     summary: dict[str, Any] = json.loads((out / "summary.json").read_text())
     summary["files"] = [str(p) for p in paths]
-    summary["timings_s"]["artifacts"] = time.perf_counter() - t3
     return summary

@@ -54,21 +54,31 @@ def run_with_frames(
     every: int,
     max_side: int = 1024,
     progress: Callable[[int], None] | None = None,
+    timings: dict[str, float] | None = None,
 ) -> int:
     """``engine.run(max_scans)``, stopping at every multiple of ``every`` processed scans to
-    write a frame (and at the very end of the run). Returns the scans processed."""
+    write a frame (and at the very end of the run). Returns the scans processed; adds the
+    seconds of the filter (``engine``) and of the frames (``frames``) to ``timings``."""
     target = (
         engine.n_scans if max_scans is None else min(engine.n_scans, engine.scans_done + max_scans)
     )
     processed = 0
+    filter_s = frames_s = 0.0
     while engine.scans_done < target:
         stop = target
         if frames_dir is not None and every > 0:
             stop = min(target, (engine.scans_done // every + 1) * every)
+        began = time.perf_counter()
         processed += engine.run(stop - engine.scans_done, progress=progress)
+        drawn = time.perf_counter()
+        filter_s += drawn - began
         at_mark = frames_dir is not None and every > 0 and engine.scans_done % every == 0
         if frames_dir is not None and (at_mark or engine.done):
             write_engine_frame(engine, frames_dir, max_side)
+            frames_s += time.perf_counter() - drawn
+    if timings is not None:
+        timings["engine"] = timings.get("engine", 0.0) + filter_s
+        timings["frames"] = timings.get("frames", 0.0) + frames_s
     return processed
 
 
@@ -151,21 +161,25 @@ def finish_run(
     to ``summary.json``. ``frames_dir`` may lie inside ``out_dir`` (``slam run``) or not."""
     from slam_core.pipeline import write_artifacts
 
+    began = time.perf_counter()
     paths = write_artifacts(result, dataset, params, out_dir, timings, odometry)
     summary_path = out_dir / "summary.json"
     summary = json.loads(summary_path.read_text())
+    timing = summary.setdefault("timings_s", {})
+    added = 0.0
     if builder is not None:
         tex_paths, tex_stats = write_texture_products(
             out_dir, builder, dataset, result[0], out_dir / "occupancy.png"
         )
         paths += tex_paths
         # Timings vary from run to run; they live with the others, the rest is reproducible.
-        timing = summary.setdefault("timings_s", {})
         timing["texture"] = tex_stats.pop("seconds")
         timing["texture_per_pair"] = tex_stats.pop("seconds_per_pair")
+        added += timing["texture"]
         summary["texture"] = tex_stats
+    video_s = 0.0
     if frames_dir is not None:
-        began = time.perf_counter()
+        started = time.perf_counter()
         frames = sorted(frames_dir.glob("frame_*.png"))
         video = write_video_products(frames_dir, out_dir, params.video_fps) if params.video else []
         paths += video
@@ -174,6 +188,14 @@ def finish_run(
             "every_scans": params.frame_every,
             "video": [p.name for p in video],
         }
-        summary.setdefault("timings_s", {})["video"] = round(time.perf_counter() - began, 3)
+        video_s = time.perf_counter() - started
+        timing["video"] = round(video_s, 3)
+    # Each stage its own figure: render is the files, not the video or the texture pairs.
+    timing["render"] = round(time.perf_counter() - began - video_s, 3)
+    timing["total"] = timing.get("total", 0.0) + added + video_s + timing["render"]
+    if timing["total"] > 0:
+        summary.setdefault("scans_per_second", {})["end_to_end"] = (
+            summary.get("scans_processed", 0) / timing["total"]
+        )
     summary_path.write_text(json.dumps(summary, indent=2))
     return paths

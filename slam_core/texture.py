@@ -7,27 +7,46 @@ left camera, moved to the vehicle frame with ``Vehicle2Stereo`` and to the world
 SLAM pose at the image's stamp. Points within a height band of the ground are the road;
 their colours are averaged per cell (never overwritten), in tiles so memory follows the
 area seen.
+
+Only what can be road is computed. :class:`RoadView` finds from the calibration the image
+rows that can see the height band within the depth band, and the disparities those depths
+give, and keeps every pixel's ray in the vehicle frame; a pair then costs one matcher call
+on those rows and a few array passes, and its colours are summed per texture cell in image
+space (one ``bincount``, :func:`cell_window`) before the map is touched.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
+from typing import Literal
 
 import cv2
 import numpy as np
+from numba import njit
 from pydantic import BaseModel, ConfigDict, Field
 
 from slam_core.calibration import CameraModel, Extrinsic
 from slam_core.errors import GeometryError
 
+SGBM_MODES = {
+    "sgbm": cv2.STEREO_SGBM_MODE_SGBM,
+    "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+    "hh": cv2.STEREO_SGBM_MODE_HH,
+}
+
 
 class SgbmParams(BaseModel):
-    """OpenCV StereoSGBM settings (P1 and P2 default to 8 and 32 x channels x block^2)."""
+    """OpenCV StereoSGBM settings (P1 and P2 default to 8 and 32 x channels x block^2).
+
+    ``min_disparity`` / ``num_disparities`` None: the range the depth band gives on the rows
+    that see the road (:class:`RoadView`), so no disparity is searched that cannot be road.
+    """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    min_disparity: int = Field(0, ge=0, le=256)
-    num_disparities: int = Field(128, ge=16, le=512, multiple_of=16)
+    min_disparity: int | None = Field(None, ge=0, le=256)
+    num_disparities: int | None = Field(None, ge=16, le=512, multiple_of=16)
     block_size: int = Field(5, ge=1, le=31)
     p1: int | None = Field(None, ge=0)
     p2: int | None = Field(None, ge=0)
@@ -35,6 +54,9 @@ class SgbmParams(BaseModel):
     speckle_window_size: int = Field(100, ge=0)
     speckle_range: int = Field(2, ge=0)
     disp12_max_diff: int = Field(1, ge=-1)
+    mode: Literal["sgbm", "3way", "hh"] = Field(
+        "3way", description="OpenCV mode: 5 paths, 3-way (parallel), or full 8 paths"
+    )
 
 
 class TextureParams(BaseModel):
@@ -52,6 +74,9 @@ class TextureParams(BaseModel):
     min_depth: float = Field(2.0, gt=0.0, description="nearest usable depth in metres")
     max_depth: float = Field(25.0, gt=0.0, description="farthest usable depth in metres")
     image_stride: int = Field(1, ge=1, description="use every n-th image pair")
+    match_scale: Literal[1, 2] = Field(
+        1, description="match (and colour) at full (1) or half (2) resolution"
+    )
     sgbm: SgbmParams = SgbmParams()
 
 
@@ -97,10 +122,16 @@ class StereoRig:
         return float(self.left.projection[0, 0])
 
     def rectify(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.rectify_rows(left, right, 0, self.left.height)
+
+    def rectify_rows(
+        self, left: np.ndarray, right: np.ndarray, row0: int, row1: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Rows [row0, row1) of the rectified pair (the maps say where each comes from)."""
         m = self.maps
         return (
-            cv2.remap(left, m[0], m[1], cv2.INTER_LINEAR),
-            cv2.remap(right, m[2], m[3], cv2.INTER_LINEAR),
+            cv2.remap(left, m[0][row0:row1], m[1][row0:row1], cv2.INTER_LINEAR),
+            cv2.remap(right, m[2][row0:row1], m[3][row0:row1], cv2.INTER_LINEAR),
         )
 
 
@@ -130,47 +161,258 @@ def needs_rectification(rig: StereoRig, left: np.ndarray, right: np.ndarray) -> 
     return rect < raw
 
 
-def disparity(left_gray: np.ndarray, right_gray: np.ndarray, params: SgbmParams) -> np.ndarray:
-    """(H, W) float32 disparity in pixels by semi-global matching; <= 0 where invalid."""
-    block = params.block_size
-    matcher = cv2.StereoSGBM.create(
-        minDisparity=params.min_disparity,
-        numDisparities=params.num_disparities,
-        blockSize=block,
-        P1=params.p1 if params.p1 is not None else 8 * block * block,
-        P2=params.p2 if params.p2 is not None else 32 * block * block,
-        disp12MaxDiff=params.disp12_max_diff,
-        uniquenessRatio=params.uniqueness_ratio,
-        speckleWindowSize=params.speckle_window_size,
-        speckleRange=params.speckle_range,
-        mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
-    )
-    return matcher.compute(left_gray, right_gray).astype(np.float32) / 16.0
-
-
-def disparity_to_points(
-    disp: np.ndarray, projection: np.ndarray, baseline_m: float, min_depth: float, max_depth: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Back-project valid disparities: (N, 3) points in the rectified left camera frame
-    (x right, y down, z forward, metres) and their (N,) flat pixel indices.
-
-    z = f b / d, x = (u - c_u) z / f_u, y = (v - c_v) z / f_v (PAPER.md eq. 49-51).
-    """
+def _pixel_rays(
+    projection: np.ndarray, to_vehicle: np.ndarray, u: np.ndarray, v: np.ndarray
+) -> np.ndarray:
+    """(3, len(v), len(u)) vehicle-frame offset per metre of depth of pixels (u, v)."""
     fu, fv, cu, cv_ = projection[0, 0], projection[1, 1], projection[0, 2], projection[1, 2]
-    with np.errstate(divide="ignore"):
-        depth = np.where(disp > 0, fu * baseline_m / disp, np.inf)
-    index = np.flatnonzero((depth >= min_depth) & (depth <= max_depth))
-    z = depth.ravel()[index]
-    v, u = np.divmod(index, disp.shape[1])
-    points = np.column_stack([(u - cu) * z / fu, (v - cv_) * z / fv, z])
-    return points, index
+    x = np.broadcast_to((u - cu) / fu, (v.size, u.size))
+    y = np.broadcast_to(((v - cv_) / fv)[:, None], (v.size, u.size))
+    return np.einsum("ij,jhw->ihw", to_vehicle, np.stack([x, y, np.ones_like(x)]))
 
 
-def camera_to_vehicle(points_rect: np.ndarray, rig: StereoRig, rectified: bool) -> np.ndarray:
-    """(N, 3) rectified-camera points to the vehicle frame (x forward, y left, z up)."""
-    # Rectification rotated the camera by R: p_rect = R p_cam, so p_cam = R^T p_rect.
-    cam = points_rect @ rig.left.rectification if rectified else points_rect
-    return rig.vehicle_to_left.apply(cam)
+def _band_depths(
+    rays_z: np.ndarray, origin_z: float, z_lo: float, z_hi: float, d_lo: float, d_hi: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per pixel, the depth interval [near, far] whose points lie in the height band and the
+    depth band (empty where near > far). Height is origin_z + depth * ray_z."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a = (z_lo - origin_z) / rays_z
+        b = (z_hi - origin_z) / rays_z
+    level = rays_z == 0  # a level ray: all depths or none
+    inside = z_lo <= origin_z <= z_hi
+    near = np.where(level, -np.inf if inside else np.inf, np.minimum(a, b))
+    far = np.where(level, np.inf if inside else -np.inf, np.maximum(a, b))
+    return np.maximum(near, d_lo), np.minimum(far, d_hi)
+
+
+@dataclass(frozen=True)
+class RoadView:
+    """What of the rectified left image can see the road: rows, disparities, pixel rays.
+
+    Built once per rig and settings. The matching grid is rows ``[row0, row1)`` of the
+    rectified image, reduced by ``scale`` (1 full, 2 half resolution). ``rays`` (3, h, w)
+    float32 is each grid pixel's vehicle-frame offset per metre of depth: its point is
+    ``origin + depth * ray`` with ``depth = focal_baseline / disparity`` (grid pixels).
+    """
+
+    row0: int
+    row1: int
+    scale: int
+    min_disparity: int
+    num_disparities: int
+    focal_baseline: float
+    origin: np.ndarray = field(repr=False)
+    rays: np.ndarray = field(repr=False)
+    rectified: bool
+    params: TextureParams
+
+    @staticmethod
+    def build(rig: StereoRig, params: TextureParams, rectified: bool) -> RoadView:
+        proj = np.asarray(rig.left.projection, dtype=np.float64)
+        ext = rig.vehicle_to_left
+        # Rectified camera -> left camera (p_cam = R^T p_rect) -> vehicle.
+        rot = ext.rotation @ rig.left.rectification.T if rectified else ext.rotation
+        origin = np.asarray(ext.translation, dtype=np.float64)
+        h, w = rig.left.height, rig.left.width
+        full = _pixel_rays(proj, rot, np.arange(w, dtype=np.float64), np.arange(h, dtype=float))
+        near, far = _band_depths(
+            full[2], origin[2], params.z_min, params.z_max, params.min_depth, params.max_depth
+        )
+        seen = near <= far
+        s, sgbm = params.match_scale, params.sgbm
+        fb = float(proj[0, 0]) * rig.baseline_m / s
+        rows = np.flatnonzero(seen.any(axis=1))
+        if rows.size == 0:  # the camera cannot see the band: no pair yields a point
+            return RoadView(0, 0, s, 0, 16, fb, origin, np.zeros((3, 0, 0), np.float32),
+                            rectified, params)  # fmt: skip
+        margin = (sgbm.block_size // 2 + 1) * s  # context for the matcher's window
+        row0 = max(0, int(rows[0]) - margin)
+        row1 = min(h, int(rows[-1]) + 1 + margin)
+        row1 -= (row1 - row0) % s
+        d_lo = fb / float(far[seen].max())
+        d_hi = fb / float(near[seen].min())
+        min_d = math.floor(d_lo) if sgbm.min_disparity is None else sgbm.min_disparity
+        num_d = sgbm.num_disparities
+        if num_d is None:
+            num_d = 16 * math.ceil((math.ceil(d_hi) + 1 - min_d) / 16)
+        # Grid pixel centres in full-resolution coordinates.
+        u = s * np.arange(w // s, dtype=np.float64) + (s - 1) / 2
+        v = row0 + s * np.arange((row1 - row0) // s, dtype=np.float64) + (s - 1) / 2
+        rays = _pixel_rays(proj, rot, u, v).astype(np.float32)
+        return RoadView(row0, row1, s, min_d, num_d, fb, origin, rays, rectified, params)
+
+    @property
+    def empty(self) -> bool:
+        return self.row1 <= self.row0
+
+    def matcher(self) -> cv2.StereoSGBM:
+        p = self.params.sgbm
+        block = p.block_size
+        return cv2.StereoSGBM.create(
+            minDisparity=self.min_disparity,
+            numDisparities=self.num_disparities,
+            blockSize=block,
+            P1=p.p1 if p.p1 is not None else 8 * block * block,
+            P2=p.p2 if p.p2 is not None else 32 * block * block,
+            disp12MaxDiff=p.disp12_max_diff,
+            uniquenessRatio=p.uniqueness_ratio,
+            speckleWindowSize=p.speckle_window_size,
+            speckleRange=p.speckle_range,
+            mode=SGBM_MODES[p.mode],
+        )
+
+    def match(
+        self, left_raw: np.ndarray, right_raw: np.ndarray, rig: StereoRig
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(h, w, 3) uint8 BGR of the left grid and its (h, w) int16 disparity (1/16 px)."""
+        if left_raw.ndim != 2 or right_raw.ndim != 2:
+            raise GeometryError(f"Bayer images have one channel: {left_raw.shape}")
+        left = cv2.cvtColor(left_raw, cv2.COLOR_BAYER_BG2BGR)
+        grays = [cv2.cvtColor(x, cv2.COLOR_BAYER_BG2GRAY) for x in (left_raw, right_raw)]
+        r0, r1 = self.row0, self.row1
+        if self.rectified:
+            m = rig.maps
+            left = cv2.remap(left, m[0][r0:r1], m[1][r0:r1], cv2.INTER_LINEAR)
+            grays = [
+                cv2.remap(g, m[2 * i][r0:r1], m[2 * i + 1][r0:r1], cv2.INTER_LINEAR)
+                for i, g in enumerate(grays)
+            ]
+        else:
+            left, grays = left[r0:r1], [g[r0:r1] for g in grays]
+        if self.scale > 1:
+            size = (self.rays.shape[2], self.rays.shape[1])
+            left = cv2.resize(left, size, interpolation=cv2.INTER_AREA)
+            grays = [cv2.resize(g, size, interpolation=cv2.INTER_AREA) for g in grays]
+        return left, self.matcher().compute(grays[0], grays[1])
+
+    def road_points(self, disp16: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Flat grid indices of the pixels whose point is road (in both bands) and their
+        (N, 3) vehicle-frame points (x forward, y left, z up, metres). The plain-numpy
+        form of what :meth:`cell_window` does in one kernel."""
+        p = self.params
+        # The depth band as a disparity band, on the integers the matcher returns.
+        fb16, lo, hi = self.disparity_limits()[:3]
+        flat = disp16.ravel()
+        index = np.flatnonzero((flat >= lo) & (flat <= hi))
+        depth = fb16 / flat[index]
+        rays = self.rays.reshape(3, -1)
+        o = self.origin
+        height = o[2] + depth * rays[2, index].astype(np.float64)
+        road = (height >= p.z_min) & (height <= p.z_max)
+        index, depth = index[road], depth[road]
+        points = np.column_stack(
+            [
+                o[0] + depth * rays[0, index].astype(np.float64),
+                o[1] + depth * rays[1, index].astype(np.float64),
+                height[road],
+            ]
+        )
+        return index, points
+
+    def disparity_limits(self) -> np.ndarray:
+        """[16 f b, lowest and highest disparity of the depth band (1/16 px), z_min, z_max]."""
+        p = self.params
+        fb16 = 16.0 * self.focal_baseline
+        lo = max(math.ceil(fb16 / p.max_depth), 1)
+        return np.array([fb16, lo, math.floor(fb16 / p.min_depth), p.z_min, p.z_max])
+
+    def cell_window(self, disp16: np.ndarray, bgr: np.ndarray, pose: np.ndarray) -> CellWindow:
+        """The road pixels' colours summed per texture cell, placed with ``pose`` (3,)
+        [x, y, yaw]: :meth:`road_points` and :func:`cell_window` fused in one kernel."""
+        i0, j0, sums, counts = _road_window(
+            disp16, self.rays, self.origin, bgr, np.asarray(pose, dtype=np.float64),
+            self.disparity_limits(), self.params.resolution,
+        )  # fmt: skip
+        return CellWindow(i0, j0, sums, counts)
+
+
+@njit(cache=True, nogil=True)
+def _road_window(
+    disp16: np.ndarray,
+    rays: np.ndarray,
+    origin: np.ndarray,
+    bgr: np.ndarray,
+    pose: np.ndarray,
+    limits: np.ndarray,
+    resolution: float,
+) -> tuple[int, int, np.ndarray, np.ndarray]:
+    """The road pixels of one pair summed per texture cell, in two passes over the grid.
+
+    ``disp16`` (h, w) int16 disparity in 1/16 px, ``rays`` (3, h, w) float32, ``origin``
+    (3,) vehicle-frame camera centre, ``bgr`` (h, w, 3) uint8, ``pose`` (3,) [x, y, yaw],
+    ``limits`` [16 f b, lowest and highest disparity (1/16 px) of the depth band, z_min,
+    z_max]. Returns (i0, j0, sums (H, W, 3) RGB, counts (H, W)) as :class:`CellWindow`.
+    """
+    h, w = disp16.shape
+    fb16, d_lo, d_hi, z_lo, z_hi = limits[0], limits[1], limits[2], limits[3], limits[4]
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    pixel = np.empty(h * w, np.int32)  # the road pixels, in grid order
+    ci = np.empty(h * w, np.int64)
+    cj = np.empty(h * w, np.int64)
+    n = 0
+    for v in range(h):
+        for u in range(w):
+            d = disp16[v, u]
+            if d < d_lo or d > d_hi:
+                continue
+            depth = fb16 / d  # float64 throughout, as the numpy reference computes
+            z = origin[2] + depth * np.float64(rays[2, v, u])
+            if z < z_lo or z > z_hi:
+                continue
+            x = origin[0] + depth * np.float64(rays[0, v, u])
+            y = origin[1] + depth * np.float64(rays[1, v, u])
+            pixel[n] = v * w + u
+            ci[n] = math.floor((pose[0] + c * x - s * y) / resolution)
+            cj[n] = math.floor((pose[1] + s * x + c * y) / resolution)
+            n += 1
+    if n == 0:
+        return 0, 0, np.zeros((0, 0, 3)), np.zeros((0, 0), np.int64)
+    i0, i1 = ci[:n].min(), ci[:n].max()
+    j0, j1 = cj[:n].min(), cj[:n].max()
+    sums = np.zeros((i1 - i0 + 1, j1 - j0 + 1, 3))
+    counts = np.zeros((i1 - i0 + 1, j1 - j0 + 1), np.int64)
+    for k in range(n):
+        a, b = ci[k] - i0, cj[k] - j0
+        v, u = divmod(pixel[k], w)
+        counts[a, b] += 1
+        sums[a, b, 0] += bgr[v, u, 2]  # BGR pixel to RGB sums
+        sums[a, b, 1] += bgr[v, u, 1]
+        sums[a, b, 2] += bgr[v, u, 0]
+    return i0, j0, sums, counts
+
+
+@dataclass(frozen=True)
+class CellWindow:
+    """Colour sums and counts of a block of texture cells: cells [i0, i0 + h) x [j0, j0 + w).
+
+    ``sums`` (h, w, 3) float64 RGB sums (of integers 0..255, so exact and order-free),
+    ``counts`` (h, w) int64.
+    """
+
+    i0: int
+    j0: int
+    sums: np.ndarray
+    counts: np.ndarray
+
+    @property
+    def points(self) -> int:
+        return int(self.counts.sum())
+
+
+def cell_window(world_xy: np.ndarray, rgb: np.ndarray, resolution: float) -> CellWindow | None:
+    """Sum (N, 3) RGB colours of (N, 2) world points (metres) per ``resolution`` cell over
+    the block the points cover: one ``bincount`` for the colours, one for the counts."""
+    if world_xy.shape[0] == 0:
+        return None
+    cells = np.floor(world_xy / resolution).astype(np.int64)
+    lo = cells.min(axis=0)
+    h, w = (cells.max(axis=0) - lo + 1).tolist()
+    flat = (cells[:, 0] - lo[0]) * w + (cells[:, 1] - lo[1])
+    counts = np.bincount(flat, minlength=h * w).reshape(h, w)
+    channel = (3 * flat)[:, None] + np.arange(3)
+    sums = np.bincount(channel.ravel(), weights=rgb.ravel().astype(np.float64), minlength=3 * h * w)
+    return CellWindow(int(lo[0]), int(lo[1]), sums.reshape(h, w, 3), counts)
 
 
 class TextureMap:
@@ -190,24 +432,43 @@ class TextureMap:
 
     def add(self, world_xy: np.ndarray, rgb: np.ndarray) -> None:
         """Add (N, 2) world points in metres with their (N, 3) RGB colours (0..255)."""
-        if world_xy.shape[0] == 0:
-            return
-        cells = np.floor(world_xy / self.resolution).astype(np.int64)
-        tiles = np.floor_divide(cells, self.tile)
-        local = cells - tiles * self.tile
-        flat_tile = tiles[:, 0] * (1 << 32) + tiles[:, 1]
-        order = np.argsort(flat_tile, kind="stable")
-        bounds = np.flatnonzero(np.diff(flat_tile[order])) + 1
-        for chunk in np.split(order, bounds):
-            key = (int(tiles[chunk[0], 0]), int(tiles[chunk[0], 1]))
-            if key not in self.sums:
-                self.sums[key] = np.zeros((self.tile * self.tile, 3))
-                self.counts[key] = np.zeros(self.tile * self.tile, dtype=np.int64)
-            idx = local[chunk, 0] * self.tile + local[chunk, 1]
-            n = self.tile * self.tile
-            self.counts[key] += np.bincount(idx, minlength=n)
-            for c in range(3):
-                self.sums[key][:, c] += np.bincount(idx, weights=rgb[chunk, c], minlength=n)
+        window = cell_window(world_xy, rgb, self.resolution)
+        if window is not None:
+            self.add_window(window)
+
+    def add_window(self, window: CellWindow) -> None:
+        """Add a block of cell sums and counts into the tiles it overlaps."""
+        t = self.tile
+        h, w = window.counts.shape
+        for ti in range(window.i0 // t, (window.i0 + h - 1) // t + 1):
+            for tj in range(window.j0 // t, (window.j0 + w - 1) // t + 1):
+                a0, b0 = max(window.i0, ti * t), max(window.j0, tj * t)
+                a1, b1 = min(window.i0 + h, (ti + 1) * t), min(window.j0 + w, (tj + 1) * t)
+                src = np.s_[a0 - window.i0 : a1 - window.i0, b0 - window.j0 : b1 - window.j0]
+                counts = window.counts[src]
+                if not counts.any():
+                    continue  # tiles exist only where points arrived
+                dst = np.s_[a0 - ti * t : a1 - ti * t, b0 - tj * t : b1 - tj * t]
+                self._tile_counts(ti, tj)[dst] += counts
+                self._tile_sums(ti, tj)[dst] += window.sums[src]
+
+    def _tile_counts(self, ti: int, tj: int) -> np.ndarray:
+        key = (ti, tj)
+        if key not in self.counts:
+            self.sums[key] = np.zeros((self.tile * self.tile, 3))
+            self.counts[key] = np.zeros(self.tile * self.tile, dtype=np.int64)
+        return self.counts[key].reshape(self.tile, self.tile)
+
+    def _tile_sums(self, ti: int, tj: int) -> np.ndarray:
+        return self.sums[(ti, tj)].reshape(self.tile, self.tile, 3)
+
+    def merge(self, other: TextureMap) -> None:
+        """Add another map's sums and counts (same resolution and tiles)."""
+        if (other.resolution, other.tile) != (self.resolution, self.tile):
+            raise GeometryError("texture maps of different cells cannot be merged")
+        for ti, tj in sorted(other.counts):
+            self._tile_counts(ti, tj)[:] += other.counts[(ti, tj)].reshape(self.tile, self.tile)
+            self._tile_sums(ti, tj)[:] += other.sums[(ti, tj)].reshape(self.tile, self.tile, 3)
 
     def cells_covered(self) -> int:
         return int(sum(int((c > 0).sum()) for c in self.counts.values()))
@@ -285,17 +546,11 @@ def road_points(
     params: TextureParams,
     rectify: bool,
 ) -> PairResult:
-    """Road-surface points and colours of one raw Bayer pair."""
-    left, right = decode_bayer(left_raw), decode_bayer(right_raw)
-    if rectify:
-        left, right = rig.rectify(left, right)
-    disp = disparity(
-        cv2.cvtColor(left, cv2.COLOR_BGR2GRAY), cv2.cvtColor(right, cv2.COLOR_BGR2GRAY), params.sgbm
-    )
-    points, index = disparity_to_points(
-        disp, rig.left.projection, rig.baseline_m, params.min_depth, params.max_depth
-    )
-    vehicle = camera_to_vehicle(points, rig, rectify)
-    road = (vehicle[:, 2] >= params.z_min) & (vehicle[:, 2] <= params.z_max)
-    bgr = left.reshape(-1, 3)[index[road]]
-    return PairResult(vehicle[road], bgr[:, ::-1].astype(np.float64), float((disp > 0).mean()))
+    """Road-surface points and colours of one raw Bayer pair (the view built for it)."""
+    view = RoadView.build(rig, params, rectify)
+    if view.empty:
+        return PairResult(np.zeros((0, 3)), np.zeros((0, 3)), 0.0)
+    bgr, disp16 = view.match(left_raw, right_raw, rig)
+    index, points = view.road_points(disp16)
+    rgb = bgr.reshape(-1, 3)[index, ::-1].astype(np.float64)
+    return PairResult(points, rgb, float((disp16 > 0).mean()))

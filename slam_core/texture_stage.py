@@ -19,14 +19,13 @@ import numpy as np
 
 from slam_core.calibration import Calibration
 from slam_core.errors import DatasetError, SlamError
-from slam_core.lidar import vehicle_to_world
 from slam_core.texture import (
+    RoadView,
     StereoRig,
     TextureMap,
     TextureParams,
     decode_bayer,
     needs_rectification,
-    road_points,
 )
 from slam_core.trajectory import Trajectory
 
@@ -55,7 +54,12 @@ def read_raw(path: Path) -> np.ndarray:
 
 
 class TextureBuilder:
-    """Accumulates the texture of ``pairs`` ((t_ns, left, right) paths) along ``trajectory``."""
+    """Accumulates the texture of ``pairs`` ((t_ns, left, right) paths) along ``trajectory``.
+
+    ``run`` goes through the pairs in order from ``done``; a builder started at ``start``
+    covers a part of them (a worker's share), and parts combine with ``merge``: the sums
+    are of integer colours, so any split and any order give the same bytes.
+    """
 
     def __init__(
         self,
@@ -63,27 +67,59 @@ class TextureBuilder:
         rig: StereoRig,
         trajectory: Trajectory,
         params: TextureParams,
+        start: int = 0,
     ) -> None:
         t0, t1 = trajectory.t_ns[0], trajectory.t_ns[-1]
         # Pairs outside the trajectory's time span have no pose to place them with.
         self.pairs = [p for p in pairs[:: params.image_stride] if t0 <= p[0] <= t1]
         self.rig, self.trajectory, self.params = rig, trajectory, params
         self.texture = TextureMap(params.resolution)
-        self.done = 0
+        self.done = start
+        self.processed = 0
         self.rectify: bool | None = params.rectify
         self.seconds = 0.0
         self.points = 0
         self.skipped: list[str] = []
+        self._view: RoadView | None = None
 
     @property
     def total(self) -> int:
         return len(self.pairs)
+
+    def resolve_rectify(self) -> bool:
+        """Whether the pairs need rectifying: the setting, else decided from the first pair
+        (the same for every part of a job, so the parts agree)."""
+        if self.rectify is None:
+            self.rectify = False
+            for _, left_path, right_path in self.pairs:
+                try:
+                    left, right = read_raw(left_path), read_raw(right_path)
+                except DatasetError:
+                    continue
+                self.rectify = needs_rectification(
+                    self.rig, decode_bayer(left), decode_bayer(right)
+                )
+                break
+        return self.rectify
+
+    def view(self) -> RoadView:
+        """The rig's road view for these settings, built on first use."""
+        if self._view is None:
+            self._view = RoadView.build(self.rig, self.params, self.resolve_rectify())
+        return self._view
+
+    def use_view(self, view: RoadView) -> None:
+        """Share a view built before for the same rig and settings (it costs a ray table)."""
+        if view.params != self.params or view.rectified != self.resolve_rectify():
+            raise SlamError("the road view was built for other texture settings")
+        self._view = view
 
     def run(
         self, max_pairs: int | None = None, progress: Callable[[int], None] | None = None
     ) -> int:
         end = self.total if max_pairs is None else min(self.total, self.done + max_pairs)
         start = self.done
+        view = self.view()
         for t_ns, left_path, right_path in self.pairs[start:end]:
             began = time.perf_counter()
             try:
@@ -91,31 +127,45 @@ class TextureBuilder:
             except DatasetError as exc:  # one bad image must not sink the run
                 self.skipped.append(str(exc))
             else:
-                if self.rectify is None:
-                    self.rectify = needs_rectification(
-                        self.rig, decode_bayer(left), decode_bayer(right)
-                    )
-                pair = road_points(left, right, self.rig, self.params, self.rectify)
-                pose = self.trajectory.interpolate(np.array([t_ns], dtype=np.int64))[0]
-                world = vehicle_to_world(pair.points_vehicle[:, :2], pose)
-                self.texture.add(world, pair.rgb)
-                self.points += int(world.shape[0])
+                self._add_pair(view, left, right, t_ns)
             self.done += 1
+            self.processed += 1
             self.seconds += time.perf_counter() - began
             if progress is not None:
                 progress(1)
         return end - start
 
+    def _add_pair(self, view: RoadView, left: np.ndarray, right: np.ndarray, t_ns: int) -> None:
+        if view.empty:
+            return
+        bgr, disp16 = view.match(left, right, self.rig)
+        pose = self.trajectory.interpolate(np.array([t_ns], dtype=np.int64))[0]
+        window = view.cell_window(disp16, bgr, pose)
+        if window.counts.size:
+            self.texture.add_window(window)
+            self.points += window.points
+
+    def merge(self, part: TextureBuilder) -> None:
+        """Add a part's texture and counters (parts are merged in their order)."""
+        self.texture.merge(part.texture)
+        self.processed += part.processed
+        self.done = max(self.done, part.done)
+        self.seconds += part.seconds
+        self.points += part.points
+        self.skipped += part.skipped
+        if self.rectify is None:
+            self.rectify = part.rectify
+
     def stats(self) -> dict[str, Any]:
         return {
             "pairs": self.total,
-            "pairs_done": self.done,
+            "pairs_done": self.processed,
             "rectified": self.rectify,
             "road_points": self.points,
             "cells_covered": self.texture.cells_covered(),
             "resolution_m": self.params.resolution,
             "seconds": round(self.seconds, 3),
-            "seconds_per_pair": round(self.seconds / self.done, 4) if self.done else None,
+            "seconds_per_pair": round(self.seconds / self.processed, 4) if self.processed else None,
             "skipped": self.skipped,
         }
 
@@ -123,6 +173,7 @@ class TextureBuilder:
         state = self.texture.state_dict()
         state.update(
             texture_done=np.array(self.done),
+            texture_processed=np.array(self.processed),
             texture_rectify=np.array(-1 if self.rectify is None else int(self.rectify)),
             texture_seconds=np.array(self.seconds),
             texture_points=np.array(self.points),
@@ -133,11 +184,13 @@ class TextureBuilder:
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
         self.texture = TextureMap.from_state_dict(state)
         self.done = int(state["texture_done"])
+        self.processed = int(state["texture_processed"])
         rect = int(state["texture_rectify"])
         self.rectify = None if rect < 0 else bool(rect)
         self.seconds = float(state["texture_seconds"])
         self.points = int(state["texture_points"])
         self.skipped = list(json.loads(str(state["texture_skipped"])))
+        self._view = None
 
 
 def write_texture(out_dir: Path, texture: TextureMap) -> list[Path]:

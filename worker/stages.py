@@ -1,10 +1,15 @@
-"""The stages of a job, one bounded step at a time; each calls ``slam_core`` and stores.
+"""The stages of a job (the handlers ``service.stage_table`` names); each calls ``slam_core``.
 
 ``slam``: one chunk of scans per step, from the last checkpoint to the next, writing a
 frame at every multiple of ``frame_every`` scans; then the engine state is saved
 (``save_state`` writes a temp file and renames it) and a preview of the map is written.
-``texture``: a chunk of stereo pairs per step along the final trajectory, resuming from its
-own checkpoint. ``render``: the artefacts from the final states (``products.finish_run``,
+The last chunk also computes the run's final result once (``backend.final_result``: the
+filter's, or the pose-graph back end's) and stores it (``final.npz``): the later stages
+read it and never rerun the back end.
+``texture``: fanned out. ``texture_plan`` splits the pairs along the final trajectory into
+parts of ``settings.texture_part_pairs`` and decides rectification once; each ``texture_part``
+writes its part's colour sums and counts to its own checkpoint.
+``render``: the parts merged in their order, then the artefacts (``products.finish_run``,
 the same function ``slam run`` uses), the frames zipped.
 """
 
@@ -12,9 +17,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import mimetypes
 import os
 import shutil
+import time
 import zipfile
 from collections import OrderedDict
 from pathlib import Path
@@ -28,14 +35,16 @@ from slam_core.backend import final_result
 from slam_core.config import RunParams
 from slam_core.engine import SlamEngine, SlamInputs
 from slam_core.frames import render_frame
+from slam_core.grid import TiledGrid
 from slam_core.io.dataset import Dataset, open_dataset
 from slam_core.pipeline import prepare_inputs
 from slam_core.products import finish_run, new_texture_builder, run_with_frames
+from slam_core.texture import RoadView
 from slam_core.texture_stage import TextureBuilder
-from worker.runner import StepResult, WorkerContext, chunks_for
+from slam_core.trajectory import Trajectory
+from worker.context import StepResult, WorkerContext, chunks_for
 
-# Stereo pairs per texture step: a pair takes well under a second, so a step is short.
-TEXTURE_CHUNK_PAIRS = 25
+FinalResult = tuple[Trajectory, TiledGrid, dict[str, Any]]
 
 # Reading a real drive takes seconds; a worker keeps the last few it used.
 _INPUTS: OrderedDict[str, tuple[Dataset, SlamInputs]] = OrderedDict()
@@ -86,8 +95,9 @@ def _write_preview(ctx: WorkerContext, job_id: str, engine: SlamEngine) -> None:
 
 
 def slam_chunk(ctx: WorkerContext, job: dict[str, Any]) -> StepResult:
-    """Run scans up to the next chunk boundary and checkpoint the engine."""
-    _, _, engine = _engine(ctx, job)
+    """Run scans up to the next chunk boundary and checkpoint the engine; after the last
+    chunk, store the final result."""
+    _, params, engine = _engine(ctx, job)
     chunk_scans = int(job["chunk_scans"])
     n = engine.n_scans
     # Chunk c ends at scan (c + 1) * chunk_scans: a rerun after a kill ends where the first
@@ -95,8 +105,8 @@ def slam_chunk(ctx: WorkerContext, job: dict[str, Any]) -> StepResult:
     # after saving, before committing) is taken as it is.
     chunk = int(job["steps_done"]) - int(job.get("stage_step0", 0))
     target = min(n, (chunk + 1) * chunk_scans)
+    timings: dict[str, float] = {}
     if engine.scans_done < target or ctx.storage.latest_checkpoint(job["id"]) is None:
-        params = engine.params
         frames = ctx.storage.frames_dir(job["id"]) if params.frame_every > 0 else None
         run_with_frames(
             engine,
@@ -104,6 +114,7 @@ def slam_chunk(ctx: WorkerContext, job: dict[str, Any]) -> StepResult:
             frames,
             params.frame_every,
             params.frame_max_side,
+            timings=timings,
         )
         folder = ctx.storage.checkpoint_dir(job["id"])
         folder.mkdir(parents=True, exist_ok=True)
@@ -112,6 +123,10 @@ def slam_chunk(ctx: WorkerContext, job: dict[str, Any]) -> StepResult:
             if old != saved:
                 old.unlink(missing_ok=True)
         _write_preview(ctx, job["id"], engine)
+    if engine.done and not _final_path(ctx, job).is_file():
+        began = time.perf_counter()
+        _save_final(ctx, job, final_result(engine, params))
+        timings["backend"] = time.perf_counter() - began
     return StepResult(
         stage_done=engine.done,
         stage_fraction=engine.scans_done / n if n else 1.0,
@@ -121,7 +136,32 @@ def slam_chunk(ctx: WorkerContext, job: dict[str, Any]) -> StepResult:
             "chunks_done": chunks_for(engine.scans_done, chunk_scans) if engine.scans_done else 0,
             "chunks_total": chunks_for(n, chunk_scans),
         },
+        timings=timings,
     )
+
+
+def _final_path(ctx: WorkerContext, job: dict[str, Any]) -> Path:
+    return ctx.storage.checkpoint_dir(job["id"]) / "final.npz"
+
+
+def _save_final(ctx: WorkerContext, job: dict[str, Any], result: FinalResult) -> None:
+    """The final (trajectory, grid, stats) in the job's storage, written then renamed."""
+    trajectory, grid, stats = result
+    arrays = {
+        **grid.state_dict(),
+        "trajectory_t_ns": trajectory.t_ns,
+        "trajectory_poses": trajectory.poses,
+        "stats": np.array(json.dumps(stats)),
+    }
+    with ctx.storage.atomic_file(_final_path(ctx, job)) as tmp, tmp.open("wb") as fh:
+        np.savez(fh, **arrays)  # type: ignore[arg-type]  # numpy stub: kwds
+
+
+def _load_final(ctx: WorkerContext, job: dict[str, Any]) -> FinalResult:
+    with np.load(_final_path(ctx, job)) as state:
+        arrays = dict(state)
+    trajectory = Trajectory(arrays["trajectory_t_ns"], arrays["trajectory_poses"])
+    return trajectory, TiledGrid.from_state_dict(arrays), json.loads(str(arrays["stats"]))
 
 
 def _zip_folder(folder: Path, target: Path) -> Path:
@@ -152,60 +192,117 @@ def manifest_of(folder: Path) -> list[dict[str, Any]]:
     return entries
 
 
-def _texture_builder(
-    ctx: WorkerContext,
-    job: dict[str, Any],
-    dataset: Dataset,
-    params: RunParams,
-    engine: SlamEngine,
-) -> TextureBuilder | None:
-    """The job's texture builder along the final trajectory, at its last checkpoint."""
-    if not params.texture.enabled or not dataset.images:
-        return None  # no texture: the back end (loop_closure) need not run for it
-    builder = new_texture_builder(dataset, final_result(engine, params)[0], params.texture)
-    checkpoint = ctx.storage.texture_checkpoint(job["id"])
-    if builder is not None and checkpoint is not None:
-        with np.load(checkpoint) as state:
-            builder.load_state_dict(dict(state))
+def _job_inputs(ctx: WorkerContext, job: dict[str, Any]) -> tuple[Dataset, RunParams, SlamInputs]:
+    params = RunParams.model_validate(job["params"])
+    dataset, inputs = _inputs(ctx, job["dataset_id"], params)
+    return dataset, params, inputs
+
+
+def _plan_path(ctx: WorkerContext, job: dict[str, Any]) -> Path:
+    return ctx.storage.checkpoint_dir(job["id"]) / "texture-plan.json"
+
+
+def _part_path(ctx: WorkerContext, job: dict[str, Any], part: int) -> Path:
+    return ctx.storage.checkpoint_dir(job["id"]) / f"texture-part-{part:05d}.npz"
+
+
+def texture_plan(ctx: WorkerContext, job: dict[str, Any]) -> int:
+    """The number of texture parts (at least one, empty when there are no images), with
+    rectification decided once from the first pair so that every part agrees."""
+    dataset, params, _ = _job_inputs(ctx, job)
+    builder = new_texture_builder(dataset, _final_trajectory(ctx, job), params.texture)
+    # A pair takes a tenth of a second or so: a part of 25 takes seconds, and a 1160-pair
+    # drive has some 50 parts to spread over the workers.
+    plan: dict[str, Any] = {
+        "pairs": 0,
+        "rectify": None,
+        "part_pairs": ctx.settings.texture_part_pairs,
+    }
+    if builder is not None and builder.total > 0:
+        plan.update(pairs=builder.total, rectify=builder.resolve_rectify())
+    ctx.storage.write_bytes_atomic(_plan_path(ctx, job), json.dumps(plan).encode())
+    return max(1, math.ceil(plan["pairs"] / plan["part_pairs"]))
+
+
+# Per worker process, the last few jobs' final trajectory and road view: every part of a
+# job needs them, and they cost a file read and a ray table each.
+_PART_SETUP: OrderedDict[str, tuple[Trajectory, RoadView | None]] = OrderedDict()
+
+
+def _final_trajectory(ctx: WorkerContext, job: dict[str, Any]) -> Trajectory:
+    with np.load(_final_path(ctx, job)) as state:
+        return Trajectory(state["trajectory_t_ns"], state["trajectory_poses"])
+
+
+def _planned_builder(ctx: WorkerContext, job: dict[str, Any]) -> TextureBuilder | None:
+    """A builder along the final trajectory with the plan's rectification (None: no
+    texture), sharing the worker's road view of the job."""
+    dataset, params, _ = _job_inputs(ctx, job)
+    if job["id"] not in _PART_SETUP:
+        _PART_SETUP[job["id"]] = (_final_trajectory(ctx, job), None)
+        while len(_PART_SETUP) > _INPUTS_KEEP:
+            _PART_SETUP.popitem(last=False)
+    trajectory, view = _PART_SETUP[job["id"]]
+    builder = new_texture_builder(dataset, trajectory, params.texture)
+    if builder is None or builder.total == 0:
+        return builder
+    builder.rectify = json.loads(_plan_path(ctx, job).read_text())["rectify"]
+    if view is None:
+        _PART_SETUP[job["id"]] = (trajectory, builder.view())
+    else:
+        builder.use_view(view)
     return builder
 
 
-def texture_chunk(ctx: WorkerContext, job: dict[str, Any]) -> StepResult:
-    """Place the next chunk of stereo pairs into the texture map and checkpoint it."""
-    dataset, params, engine = _engine(ctx, job)
-    builder = _texture_builder(ctx, job, dataset, params, engine)
-    if builder is None or builder.total == 0:
-        return StepResult(stage_done=True)
-    chunk = int(job["steps_done"]) - int(job.get("stage_step0", 0))
-    target = min(builder.total, (chunk + 1) * TEXTURE_CHUNK_PAIRS)
-    if builder.done < target:
-        builder.run(target - builder.done)
-        path = ctx.storage.texture_checkpoint_path(job["id"], builder.done)
+def texture_part(ctx: WorkerContext, job: dict[str, Any], part: int) -> StepResult:
+    """Texture pairs [part * K, (part + 1) * K) (K from the plan, so the same for every
+    part of a job whatever the workers' settings) into the part's own checkpoint. A part whose
+    checkpoint exists (killed after writing it) is not run again."""
+    path = _part_path(ctx, job, part)
+    if not path.is_file():
+        builder = _planned_builder(ctx, job)
+        state: dict[str, np.ndarray] = {}
+        if builder is not None and builder.total > 0:
+            size = int(json.loads(_plan_path(ctx, job).read_text())["part_pairs"])
+            builder.done = part * size
+            builder.run(size)
+            state = builder.state_dict()
         with ctx.storage.atomic_file(path) as tmp, tmp.open("wb") as fh:
-            np.savez(fh, **builder.state_dict())  # type: ignore[arg-type]  # numpy stub: kwds
-        for old in ctx.storage.checkpoint_dir(job["id"]).glob("texture-*.npz"):
-            if old != path:
-                old.unlink(missing_ok=True)
-    return StepResult(
-        stage_done=builder.done >= builder.total, stage_fraction=builder.done / builder.total
-    )
+            np.savez(fh, **state)  # type: ignore[arg-type]  # numpy stub: kwds
+    return StepResult(stage_done=False)
+
+
+def _merged_texture(ctx: WorkerContext, job: dict[str, Any]) -> TextureBuilder | None:
+    """Every part's texture added into one builder, in part order."""
+    builder = _planned_builder(ctx, job)
+    if builder is None or builder.total == 0:
+        return builder
+    for part in range(int(job["parts_total"])):
+        piece = _planned_builder(ctx, job)
+        assert piece is not None
+        with np.load(_part_path(ctx, job, part)) as state:
+            piece.load_state_dict(dict(state))
+        builder.merge(piece)
+    return builder
 
 
 def render(ctx: WorkerContext, job: dict[str, Any]) -> StepResult:
-    """Write the artefacts from the final states; the frames become frames.zip."""
-    dataset, params, engine = _engine(ctx, job)
-    builder = _texture_builder(ctx, job, dataset, params, engine)
+    """Write the artefacts from the stored final result and the merged texture parts; the
+    frames become frames.zip."""
+    result = _load_final(ctx, job)
+    dataset, params, inputs = _job_inputs(ctx, job)
+    builder = _merged_texture(ctx, job)
     frames = ctx.storage.frames_dir(job["id"])
     staging = ctx.storage.temp_path(f"artifacts-{job['id']}")
     staging.mkdir(parents=True)
     try:
         finish_run(
             staging,
-            final_result(engine, params),
+            result,
             dataset,
             params,
-            {"engine": float(job["compute_s"])},
-            engine.inputs.odometry,
+            {k: float(v) for k, v in (job.get("timings_s") or {}).items()},
+            inputs.odometry,
             frames if frames.is_dir() else None,
             builder,
         )

@@ -1,4 +1,5 @@
-"""Thin, explicitly named tasks: they take a job id and a step number and call the runner."""
+"""Thin, explicitly named tasks, one per row of the stage table: they take a job id and a
+step number and call the runner."""
 
 from __future__ import annotations
 
@@ -7,9 +8,10 @@ import logging
 import redis
 from celery import Task
 
-from service.queue import RENDER, RUN_CHUNK, TEXTURE_CHUNK
+from service.stage_table import STAGES, Stage
 from worker.app import celery_app
-from worker.runner import LockBusy, LockLost, advance_job, context_from_settings
+from worker.context import context_from_settings
+from worker.runner import LockBusy, LockLost, advance_job
 
 log = logging.getLogger(__name__)
 
@@ -31,19 +33,13 @@ def _advance(task: Task, job_id: str, step: int, stage: str) -> str:
         raise task.retry(countdown=2.0, max_retries=None, exc=exc) from exc
 
 
-@celery_app.task(name=RUN_CHUNK, bind=True, max_retries=None)
-def run_chunk(self: Task, job_id: str, step: int) -> str:
-    """Run the next bounded number of scans of a job and checkpoint the engine."""
-    return _advance(self, job_id, step, "slam")
+def _register(stage: Stage) -> Task:
+    def run_step(self: Task, job_id: str, step: int) -> str:
+        return _advance(self, job_id, step, stage.name)
+
+    run_step.__doc__ = f"Run one step of a job's {stage.name} stage."
+    task: Task = celery_app.task(name=stage.task, bind=True, max_retries=None)(run_step)
+    return task
 
 
-@celery_app.task(name=TEXTURE_CHUNK, bind=True, max_retries=None)
-def texture_chunk(self: Task, job_id: str, step: int) -> str:
-    """Texture the map with the next images (stage not in the default list yet)."""
-    return _advance(self, job_id, step, "texture")
-
-
-@celery_app.task(name=RENDER, bind=True, max_retries=None)
-def render(self: Task, job_id: str, step: int) -> str:
-    """Write the artefacts of the finished run."""
-    return _advance(self, job_id, step, "render")
+TASKS: dict[str, Task] = {stage.name: _register(stage) for stage in STAGES}

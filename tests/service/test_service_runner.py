@@ -6,6 +6,7 @@ steps in any order, twice, or not at all, as a broker might after crashes.
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 from typing import Any
@@ -60,13 +61,18 @@ def _sent(ctx: WorkerContext) -> list[tuple[str, str, int]]:
     return ctx.queue.sent
 
 
-def _run_all(ctx: WorkerContext, job_id: str) -> dict[str, Any]:
-    step = 0
-    while True:
-        outcome = advance_job(ctx, job_id, step)
-        if outcome != "advanced":
-            break
-        step = _sent(ctx)[-1][2]
+def _run_all(
+    ctx: WorkerContext, job_id: str, step: int | list[int] = 0, reverse: bool = False
+) -> dict[str, Any]:
+    """Deliver step ``step`` (or these steps) and then every message sent, in order (the
+    parts of a fanned-out stage in reverse order with ``reverse``), until none is left."""
+    delivered = len(_sent(ctx))
+    pending = list(step) if isinstance(step, list) else [step]
+    while pending:
+        advance_job(ctx, job_id, pending.pop(0))
+        fresh = [n for _, j, n in _sent(ctx)[delivered:] if j == job_id]
+        delivered = len(_sent(ctx))
+        pending += fresh[::-1] if reverse else fresh
     record = ctx.jobs.get(job_id)
     assert record is not None
     return record
@@ -119,7 +125,7 @@ def test_checkpoint_saved_but_not_committed_is_reused(
     assert saved is not None and saved.name == "state-000000800.npz"
     assert advance_job(ctx, job["id"], 1) == "advanced"
     assert ctx.storage.latest_checkpoint(job["id"]) == saved  # not run a second time
-    final = _run_all_from(ctx, job["id"], 2)
+    final = _run_all(ctx, job["id"], 2)
     assert final["state"] == "succeeded" and final["scans_done"] == 1000
 
     # Same artefacts as a job that never stopped.
@@ -131,14 +137,6 @@ def test_checkpoint_saved_but_not_committed_is_reused(
     assert digests == {
         a["name"]: a["sha256"] for a in final["artifacts"] if a["name"] != "summary.json"
     }
-
-
-def _run_all_from(ctx: WorkerContext, job_id: str, step: int) -> dict[str, Any]:
-    while advance_job(ctx, job_id, step) == "advanced":
-        step = _sent(ctx)[-1][2]
-    record = ctx.jobs.get(job_id)
-    assert record is not None
-    return record
 
 
 def test_a_held_lock_makes_the_step_wait(ctx: WorkerContext, job: dict[str, Any]) -> None:
@@ -169,7 +167,7 @@ def test_a_failing_stage_fails_the_job_with_its_message(
     def broken(ctx: WorkerContext, job: dict[str, Any]) -> runner.StepResult:
         raise ValueError("the lidar is on fire")
 
-    monkeypatch.setattr(runner, "_stage_steps", lambda: {"slam": broken})
+    monkeypatch.setitem(runner.HANDLERS, "slam", broken)
     assert advance_job(ctx, job["id"], 0) == "failed"
     record = ctx.jobs.get(job["id"])
     assert record is not None
@@ -219,32 +217,44 @@ def stereo_drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return out
 
 
-def test_texture_stage_in_chunks_matches_an_uninterrupted_run(
+def test_texture_parts_fan_out_and_merge_to_the_bytes_of_run_slam(
     ctx: WorkerContext, stereo_drive: Path, tmp_path: Path
 ) -> None:
-    """Two texture steps (25 pairs each), a step re-run as after a kill, and the texture,
-    frames and video still equal those of ``run_slam`` on the same drive."""
+    """The slam stage's last step sends every texture part at once. Delivered in reverse
+    order, one part run as by a worker killed after writing its checkpoint, one delivered
+    twice: the texture, frames and video still equal those of ``run_slam``, each step is
+    committed once, and the final result was computed once."""
     import zipfile
 
     from slam_core.config import RunParams
     from slam_core.pipeline import run_slam
 
+    ctx.settings.texture_part_pairs = 8
     params = {"particles": 20, "seed": 3, "frame_every": 400}
     shutil.copytree(stereo_drive, ctx.storage.dataset_data("ds_stereo"))
     job = ctx.jobs.create(owner="tester", dataset_id="ds_stereo", params=params, chunk_scans=1000)
     step = 0
-    while True:
-        record = ctx.jobs.get(job["id"])
-        assert record is not None
-        if record["stage"] == "texture" and record["steps_done"] > record["stage_step0"]:
-            stages.texture_chunk(ctx, record)  # the second texture step's work, then "killed"
-        outcome = advance_job(ctx, job["id"], step)
-        if outcome != "advanced":
-            break
-        step = _sent(ctx)[-1][2]
-    final = ctx.jobs.get(job["id"])
-    assert final is not None and final["state"] == "succeeded", final
-    assert [s for s, _, _ in _sent(ctx)].count("texture") == 2
+    while (record := ctx.jobs.get(job["id"])) is not None and record["stage"] != "texture":
+        assert advance_job(ctx, job["id"], step) == "advanced"
+        step += 1
+    parts = record["parts_total"]
+    assert parts >= 3 and record["steps_done"] == record["stage_step0"] == step
+    assert [n for s, _, n in _sent(ctx) if s == "texture"] == list(range(step, step + parts))
+    stages.texture_part(ctx, record, 1)  # part 1's work, then "killed" before the marker
+    assert advance_job(ctx, job["id"], step + 1) == "part-done"
+    _sent(ctx).clear()
+    # A duplicate of a done part re-sends the parts neither done nor running (harmless
+    # duplicates of queued ones; it repairs lost messages), never the done one.
+    assert advance_job(ctx, job["id"], step + 1) == "duplicate-resent"
+    resent = [n for _, _, n in _sent(ctx)]
+    assert step + 1 not in resent and sorted(resent) == [
+        n for n in range(step, step + parts) if n != step + 1
+    ]
+    final = _run_all(ctx, job["id"], resent[::-1], reverse=True)
+    assert final["state"] == "succeeded", final
+    log = ctx.jobs.chunk_log(job["id"])
+    assert sorted(e["step"] for e in log) == list(range(final["steps_done"]))
+
     reference = tmp_path / "reference"
     summary = run_slam(stereo_drive, reference, RunParams(**params), progress=False)
     assert summary["texture"]["metrics"]["coverage"] > 0.3
@@ -262,6 +272,65 @@ def test_texture_stage_in_chunks_matches_an_uninterrupted_run(
         ), name
     with zipfile.ZipFile(ctx.storage.artifact_path(job["id"], "frames.zip")) as zf:
         assert sorted(zf.namelist()) == sorted(p.name for p in (reference / "frames").iterdir())
+    job_summary = json.loads(ctx.storage.artifact_path(job["id"], "summary.json").read_text())
+    assert job_summary["texture"] == summary["texture"]
+    timings = job_summary["timings_s"]
+    assert {"engine", "frames", "backend", "texture", "texture_wall", "render"} <= set(timings)
+    assert timings["engine"] < timings["total"]
+
+
+def test_a_lost_part_message_is_resent_by_the_sweepers_duplicate(
+    ctx: WorkerContext, stereo_drive: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A part message lost between broker and worker: the stall sweeper re-sends step
+    ``steps_done`` (part 0, done), whose duplicate re-sends the lost part; the final
+    result was computed by one step only."""
+    from worker.sweeper import sweep_stalled
+
+    calls: list[int] = []
+    real = stages.final_result
+
+    def counted(engine: Any, params: Any) -> Any:
+        calls.append(engine.scans_done)
+        return real(engine, params)
+
+    monkeypatch.setattr(stages, "final_result", counted)
+    ctx.settings.texture_part_pairs = 10
+    shutil.copytree(stereo_drive, ctx.storage.dataset_data("ds_lost"))
+    job = ctx.jobs.create(
+        owner="tester", dataset_id="ds_lost", params={"particles": 10, "frame_every": 0},
+        chunk_scans=2000,
+    )  # fmt: skip
+    assert advance_job(ctx, job["id"], 0) == "advanced"
+    assert advance_job(ctx, job["id"], 1) == "advanced"
+    record = ctx.jobs.get(job["id"])
+    assert record is not None and record["stage"] == "texture"
+    s0, parts = record["stage_step0"], record["parts_total"]
+    for n in range(s0, s0 + parts - 1):  # the last part's message is lost
+        advance_job(ctx, job["id"], n)
+    _sent(ctx).clear()
+    ctx.jobs.update(job["id"], updated_at="2000-01-01T00:00:00.000+00:00")
+    assert sweep_stalled(ctx, stall_after_s=60) == [job["id"]]
+    assert _sent(ctx) == [("texture", job["id"], s0)]
+    assert advance_job(ctx, job["id"], s0) == "duplicate-resent"
+    assert _sent(ctx)[-1] == ("texture", job["id"], s0 + parts - 1)
+    final = _run_all(ctx, job["id"], s0 + parts - 1)
+    assert final["state"] == "succeeded"
+    assert calls == [final["scans_done"]]  # once, at the slam -> texture boundary
+
+
+def test_the_stage_table_builds_the_queue_the_tasks_and_the_runner() -> None:
+    from service.queue import STAGE_TASKS
+    from service.stage_table import DEFAULT_STAGES, STAGES
+    from worker.app import celery_app
+    from worker.tasks import TASKS
+
+    assert tuple(s.name for s in STAGES) == DEFAULT_STAGES
+    for stage in STAGES:
+        assert STAGE_TASKS[stage.name] == stage.task
+        assert TASKS[stage.name].name == stage.task and stage.task in celery_app.tasks
+        assert callable(runner.HANDLERS[stage.name])
+        assert (stage.name in runner.PLANNERS) == (stage.planner is not None)
 
 
 def test_loop_closure_job_in_chunks_matches_run_slam(ctx: WorkerContext, tmp_path: Path) -> None:
