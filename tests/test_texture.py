@@ -7,13 +7,16 @@ import numpy as np
 import pytest
 from shared_paths import SHARED
 
+from slam_core.calibration import CameraModel, Extrinsic
 from slam_core.io.paramfiles import read_calibration
+from slam_core.lidar import vehicle_to_world
 from slam_core.texture import (
+    RoadView,
     StereoRig,
     TextureMap,
     TextureParams,
+    cell_window,
     decode_bayer,
-    disparity_to_points,
     needs_rectification,
     road_points,
 )
@@ -60,20 +63,85 @@ def test_real_road_lies_on_the_vehicle_ground_plane(
     assert np.mean(np.abs(z) < 0.15) > 0.8
 
 
-def test_back_projection_inverts_projection() -> None:
-    f, cu, cv_, b = 700.0, 640.0, 280.0, 0.5
-    proj = np.array([[f, 0, cu, 0], [0, f, cv_, 0], [0, 0, 1, 0.0]])
-    depth = np.full((20, 30), 10.0)
-    depth[5:, :] = 5.0
-    disp = (f * b / depth).astype(np.float32)
-    pts, index = disparity_to_points(disp, proj, b, 1.0, 50.0)
-    v, u = np.divmod(index, 30)
-    assert np.allclose(pts[:, 2], depth.ravel())
-    assert np.allclose(f * pts[:, 0] / pts[:, 2] + cu, u) and np.allclose(
-        f * pts[:, 1] / pts[:, 2] + cv_, v
+def _pinhole_rig(f: float = 700.0, b: float = 0.5, height_m: float = 1.5) -> StereoRig:
+    """A level rig looking forward from ``height_m``: camera x right, y down, z forward."""
+    k = np.array([[f, 0, 320.0], [0, f, 120.0], [0, 0, 1]])
+    p = np.hstack([k, np.zeros((3, 1))])
+    cam = CameraModel(640, 240, k, np.zeros(5), np.eye(3), p)
+    cam_to_vehicle = np.array([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]])
+    return StereoRig.from_calibration(
+        cam, cam, b, Extrinsic(cam_to_vehicle, np.array([0.0, 0.0, height_m]))
     )
-    none, _ = disparity_to_points(disp, proj, b, 1.0, 7.0)
-    assert none.shape[0] == 15 * 30  # the 10 m rows are beyond max depth
+
+
+def test_road_view_rows_and_disparities_follow_the_geometry() -> None:
+    """The ground z = 0 seen from 1.5 m: row v sees it at depth f h / (v - c_v). The view
+    keeps the rows whose depths fall within the band and searches their disparities."""
+    rig, params = _pinhole_rig(), TextureParams(z_min=-0.1, z_max=0.1, min_depth=3, max_depth=20)
+    view = RoadView.build(rig, params, rectified=False)
+    # Depth 20 m at z_max = 0.1: v = 120 + 700 * 1.4 / 20 = 169; the bottom row sees 7.6 m.
+    margin = params.sgbm.block_size // 2 + 1
+    assert view.row0 == 169 - margin and view.row1 == 240
+    d_far, d_near = 700 * 0.5 / 20, 700 * 0.5 / (700 * 1.4 / 119.0)
+    assert view.min_disparity == int(np.floor(d_far))
+    assert view.min_disparity + view.num_disparities > d_near
+    assert view.num_disparities % 16 == 0 and view.num_disparities <= 64
+
+
+def test_back_projection_inverts_projection() -> None:
+    """Disparities of the ground plane give back points on it, where the pixels see it."""
+    rig = _pinhole_rig()
+    params = TextureParams(z_min=-0.2, z_max=0.2, min_depth=2, max_depth=30)
+    view = RoadView.build(rig, params, rectified=False)
+    v = np.arange(view.row0, view.row1)[:, None] * np.ones((1, 640))
+    with np.errstate(divide="ignore"):
+        depth = np.where(v > 120, 700.0 * 1.5 / (v - 120), np.inf)
+    disp16 = np.where(np.isfinite(depth), np.rint(16 * 700 * 0.5 / depth), 0).astype(np.int16)
+    index, points = view.road_points(disp16)
+    assert index.size > 0.5 * disp16.size
+    assert np.abs(points[:, 2]).max() < 0.2
+    rows, cols = np.divmod(index, 640)
+    depth_q = 16 * 700 * 0.5 / disp16.ravel()[index]
+    np.testing.assert_allclose(points[:, 0], depth_q)  # x forward = camera depth
+    np.testing.assert_allclose(points[:, 1], -(cols - 320.0) * depth_q / 700.0)
+    none = view.road_points(np.zeros_like(disp16))[0]
+    assert none.size == 0
+
+
+def test_the_kernel_sums_the_cells_the_numpy_path_gives(
+    rig: StereoRig, real_pair: tuple[np.ndarray, np.ndarray]
+) -> None:
+    """The fused kernel and the plain-numpy path (points, world, ``cell_window``) agree to
+    the bit on a real pair, for a pose anywhere."""
+    view = RoadView.build(rig, TextureParams(), rectified=True)
+    bgr, disp16 = view.match(*real_pair, rig)
+    for pose in (np.array([0.0, 0.0, 0.0]), np.array([-1234.5, 678.9, -2.5])):
+        window = view.cell_window(disp16, bgr, pose)
+        index, points = view.road_points(disp16)
+        ref = cell_window(
+            vehicle_to_world(points[:, :2], pose), bgr.reshape(-1, 3)[index, ::-1], 0.1
+        )
+        assert ref is not None and window.points == index.size > 10000
+        assert (window.i0, window.j0) == (ref.i0, ref.j0)
+        assert np.array_equal(window.counts, ref.counts) and np.array_equal(window.sums, ref.sums)
+
+
+def test_parts_merged_in_any_order_equal_one_map() -> None:
+    """Integer colours sum exactly, so parts added in any order give the same bytes."""
+    rng = np.random.default_rng(4)
+    xy = rng.uniform(-40, 40, (3000, 2))
+    rgb = rng.integers(0, 256, (3000, 3)).astype(np.float64)
+    whole = TextureMap(0.1, tile_cells=16)
+    whole.add(xy, rgb)
+    parts = [TextureMap(0.1, tile_cells=16) for _ in range(3)]
+    for i, part in enumerate(parts):
+        part.add(xy[i::3], rgb[i::3])
+    for order in ([0, 1, 2], [2, 0, 1]):
+        merged = TextureMap(0.1, tile_cells=16)
+        for i in order:
+            merged.merge(parts[i])
+        a, b = merged.state_dict(), whole.state_dict()
+        assert all(np.array_equal(a[k], b[k]) for k in a)
 
 
 def test_texture_is_a_running_mean_not_an_overwrite() -> None:
