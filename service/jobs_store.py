@@ -91,6 +91,13 @@ if current and tonumber(current) < tonumber(ARGV[2]) then
 end
 return 0
 """
+_MARK_PART = """
+if redis.call('sadd', KEYS[1], ARGV[1]) == 1 then
+  redis.call('rpush', KEYS[2], ARGV[2])
+  return 1
+end
+return 0
+"""
 _RELEASE = """
 if redis.call('get', KEYS[1]) == ARGV[1] then
   return redis.call('del', KEYS[1])
@@ -231,9 +238,11 @@ class JobStore:
     def parts_key(job_id: str) -> str:
         return f"slam:job:{job_id}:parts"
 
-    def mark_part_done(self, job_id: str, part: int) -> bool:
-        """Record part ``part`` as done; False when it already was (a duplicate)."""
-        return bool(self.r.sadd(self.parts_key(job_id), part))
+    def mark_part_done(self, job_id: str, part: int, log_entry: dict[str, Any]) -> bool:
+        """Record part ``part`` as done and append ``log_entry`` to the chunk log, both or
+        neither (one script); False when it already was done (a duplicate)."""
+        keys = (self.parts_key(job_id), self.chunk_log_key(job_id))
+        return bool(self.r.eval(_MARK_PART, 2, *keys, part, json.dumps(log_entry)))
 
     def parts_done(self, job_id: str) -> set[int]:
         return {int(p) for p in cast(set[str], self.r.smembers(self.parts_key(job_id)))}

@@ -97,6 +97,8 @@ class JobPublic(BaseModel):
     scans_total: int | None
     chunks_done: int
     chunks_total: int | None
+    parts_done: int = 0  # parts of the fanned-out stage running now (texture)
+    parts_total: int = 0
     cancel_requested: bool
     created_at: datetime
     started_at: datetime | None

@@ -370,13 +370,12 @@ def _part_locked(
     elapsed = time.perf_counter() - t0
     if not heartbeat.ok or not jobs.holds_lock(lock_id, token):
         raise LockLost(lock_id)
-    if jobs.mark_part_done(job_id, part):
+    if jobs.mark_part_done(job_id, part, _log_entry(step, stage, elapsed)):
         n_done = len(jobs.parts_done(job_id))
         fraction = n_done / int(job["parts_total"])
         jobs.raise_counter(job_id, "parts_done", n_done)
         jobs.raise_counter(job_id, "progress", overall_progress(job["stages"], stage, fraction))
         jobs.update(job_id)  # touched: the stall sweeper sees the stage moving
-        _log_step(ctx, job_id, step, stage, elapsed)
     latest = jobs.get(job_id)
     if latest is None:
         storage.remove(storage.job_dir(job_id))
@@ -442,17 +441,18 @@ def _eta(job: dict[str, Any], fields: dict[str, Any], compute_s: float) -> float
     return round(per_scan * (total - done) + per_scan * min(total, job["chunk_scans"]), 1)
 
 
+def _log_entry(step: int, stage: str, elapsed: float) -> dict[str, Any]:
+    return {
+        "step": step,
+        "stage": stage,
+        "worker": f"{socket.gethostname()}:{os.getpid()}",
+        "seconds": round(elapsed, 3),
+        "at": now_iso(),
+    }
+
+
 def _log_step(ctx: WorkerContext, job_id: str, step: int, stage: str, elapsed: float) -> None:
-    ctx.jobs.log_chunk(
-        job_id,
-        {
-            "step": step,
-            "stage": stage,
-            "worker": f"{socket.gethostname()}:{os.getpid()}",
-            "seconds": round(elapsed, 3),
-            "at": now_iso(),
-        },
-    )
+    ctx.jobs.log_chunk(job_id, _log_entry(step, stage, elapsed))
 
 
 def _is_infrastructure(exc: BaseException) -> bool:

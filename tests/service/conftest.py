@@ -72,6 +72,7 @@ def service_env(
             "SLAM_LOCK_TTL_S": "6",
             "SLAM_SWEEP_INTERVAL_S": "1",
             "SLAM_STALL_AFTER_S": "15",
+            "SLAM_TEXTURE_PART_PAIRS": "3",
             "TMPDIR": str(tmp),
             "PYTHONUNBUFFERED": "1",
         }
