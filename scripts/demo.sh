@@ -27,7 +27,7 @@ docker compose run --rm -T --no-deps --user "$(id -u):$(id -g)" \
     -e NUMBA_CACHE_DIR=/tmp/numba -e MPLCONFIGDIR=/tmp/mpl -e HOME=/tmp \
     -v "$OUT:/out" --entrypoint /bin/sh api -c "
     set -e
-    slam synth /tmp/demo-drive --duration $DURATION --seed 3 --quiet
+    slam synth /tmp/demo-drive --duration $DURATION --seed 3
     slam submit /tmp/demo-drive --server http://api:8000 --key '$KEY' --wait --out /out
     echo '== trajectory error of SLAM against the ground truth'
     slam eval /out/trajectory.tum /tmp/demo-drive/ground_truth.tum

@@ -310,8 +310,8 @@ def test_a_lost_part_message_is_resent_by_the_sweepers_duplicate(
         advance_job(ctx, job["id"], n)
     _sent(ctx).clear()
     ctx.jobs.update(job["id"], updated_at="2000-01-01T00:00:00.000+00:00")
-    assert sweep_stalled(ctx, stall_after_s=60) == [job["id"]]
-    assert _sent(ctx) == [("texture", job["id"], s0)]
+    assert job["id"] in sweep_stalled(ctx, stall_after_s=60)  # (other tests' jobs too)
+    assert [m for m in _sent(ctx) if m[1] == job["id"]] == [("texture", job["id"], s0)]
     assert advance_job(ctx, job["id"], s0) == "duplicate-resent"
     assert _sent(ctx)[-1] == ("texture", job["id"], s0 + parts - 1)
     final = _run_all(ctx, job["id"], s0 + parts - 1)
