@@ -179,6 +179,7 @@ def main() -> None:
     parser.add_argument("--reference-seconds", type=float, default=120.0)
     args = parser.parse_args()
     from paper_reference import PaperSettings, run_paper_method  # beside this script
+
     from slam_core.io.dataset import open_dataset
     from slam_core.synth import SynthConfig, generate_drive
 
