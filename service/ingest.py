@@ -31,6 +31,7 @@ from service.settings import Settings
 from service.storage import Storage
 from slam_core.errors import DatasetError
 from slam_core.io.dataset import dataset_facts, open_dataset, stage_upload
+from slam_core.profiles import dataset_profile
 
 
 class IngestSlots:
@@ -74,7 +75,10 @@ def _limit_memory(memory_bytes: int) -> None:
 def validate_dataset(root: str) -> dict[str, Any]:
     """In the child: read the dataset with the core's reader; return its facts."""
     try:
-        return _facts(dataset_facts(open_dataset(root)))
+        dataset = open_dataset(root)
+        facts = _facts(dataset_facts(dataset))
+        facts["profile"] = dataset_profile(dataset).to_json()  # what 'auto' picks for it
+        return facts
     except MemoryError:
         limit = resource.getrlimit(resource.RLIMIT_AS)[0]
         raise DatasetError(f"needs more than {limit >> 20} MiB of memory to read") from None

@@ -10,14 +10,10 @@ from typing import Any
 from celery import Celery
 
 from service.settings import Settings
+from service.stage_table import STAGE_TASKS
 
-# Task names, shared by the API (which sends) and worker.tasks (which registers them).
-RUN_CHUNK = "slam.run_chunk"
-RENDER = "slam.render"
-TEXTURE_CHUNK = "slam.texture_chunk"
+# The webhook task is not a stage: it is sent by name from the runner when a job ends.
 WEBHOOK = "slam.webhook"
-
-STAGE_TASKS: dict[str, str] = {"slam": RUN_CHUNK, "texture": TEXTURE_CHUNK, "render": RENDER}
 
 
 def celery_config(settings: Settings) -> dict[str, Any]:

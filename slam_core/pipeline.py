@@ -83,11 +83,17 @@ def run_slam(
         total=engine.n_scans, unit="scan", disable=not progress, desc="slam", smoothing=0.05
     ) as bar:
         run_with_frames(
-            engine, None, frames, params.frame_every, params.frame_max_side, progress=bar.update
+            engine,
+            None,
+            frames,
+            params.frame_every,
+            params.frame_max_side,
+            progress=bar.update,
+            timings=timings,
         )
     t3 = time.perf_counter()
-    timings["engine"] = t3 - t2
     result = final_result(engine, params)
+    timings["backend"] = time.perf_counter() - t3
     result[2]["profile"] = choice.to_json()
     builder = new_texture_builder(dataset, result[0], params.texture)
     if builder is not None:
@@ -96,5 +102,4 @@ def run_slam(
     paths = finish_run(out, result, dataset, params, timings, odometry, frames, builder)
     summary: dict[str, Any] = json.loads((out / "summary.json").read_text())
     summary["files"] = [str(p) for p in paths]
-    summary["timings_s"]["artifacts"] = time.perf_counter() - t3
     return summary

@@ -56,21 +56,31 @@ def run_with_frames(
     every: int,
     max_side: int = 1024,
     progress: Callable[[int], None] | None = None,
+    timings: dict[str, float] | None = None,
 ) -> int:
     """``engine.run(max_scans)``, stopping at every multiple of ``every`` processed scans to
-    write a frame (and at the very end of the run). Returns the scans processed."""
+    write a frame (and at the very end of the run). Returns the scans processed; adds the
+    seconds of the filter (``engine``) and of the frames (``frames``) to ``timings``."""
     target = (
         engine.n_scans if max_scans is None else min(engine.n_scans, engine.scans_done + max_scans)
     )
     processed = 0
+    filter_s = frames_s = 0.0
     while engine.scans_done < target:
         stop = target
         if frames_dir is not None and every > 0:
             stop = min(target, (engine.scans_done // every + 1) * every)
+        began = time.perf_counter()
         processed += engine.run(stop - engine.scans_done, progress=progress)
+        drawn = time.perf_counter()
+        filter_s += drawn - began
         at_mark = frames_dir is not None and every > 0 and engine.scans_done % every == 0
         if frames_dir is not None and (at_mark or engine.done):
             write_engine_frame(engine, frames_dir, max_side)
+            frames_s += time.perf_counter() - drawn
+    if timings is not None:
+        timings["engine"] = timings.get("engine", 0.0) + filter_s
+        timings["frames"] = timings.get("frames", 0.0) + frames_s
     return processed
 
 
@@ -127,22 +137,27 @@ def finish_run(
     """Every artefact of a finished run in ``out_dir``: texture, video and preview, the
     Rerun recording when ``params.rerun``, then trajectories, map files and the summary
     with all their facts (``artifacts.write_run_files``). ``frames_dir`` may lie inside
-    ``out_dir`` (``slam run``) or not."""
+    ``out_dir`` (``slam run``) or not. Each stage has its own figure in
+    ``timings_s``: ``render`` is the files, not the video or the texture pairs."""
+    began = time.perf_counter()
     trajectory, grid, _ = result
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = summarise(result, dataset, params, timings, odometry)
     timing = summary.setdefault("timings_s", {})
     paths: list[Path] = []
     texture = None
+    added = 0.0
     if builder is not None:
         tex_paths, tex_stats, texture = texture_products(out_dir, builder, dataset, trajectory)
         paths += tex_paths
         # Timings vary from run to run; they live with the others, the rest is reproducible.
         timing["texture"] = tex_stats.pop("seconds")
         timing["texture_per_pair"] = tex_stats.pop("seconds_per_pair")
+        added += timing["texture"]
         summary["texture"] = tex_stats
+    video_s = 0.0
     if frames_dir is not None:
-        began = time.perf_counter()
+        started = time.perf_counter()
         frames = sorted(frames_dir.glob("frame_*.png"))
         video = write_video_products(frames_dir, out_dir, params.video_fps) if params.video else []
         paths += video
@@ -151,12 +166,23 @@ def finish_run(
             "every_scans": params.frame_every,
             "video": [p.name for p in video],
         }
-        timing["video"] = round(time.perf_counter() - began, 3)
+        video_s = time.perf_counter() - started
+        timing["video"] = round(video_s, 3)
     dead_reckoning = Trajectory(trajectory.t_ns.copy(), odometry.interpolate(trajectory.t_ns))
+    rerun_s = 0.0
     if params.rerun:
-        began = time.perf_counter()
+        started = time.perf_counter()
         paths.append(
             write_recording(out_dir / "run.rrd", dataset, trajectory, dead_reckoning, grid, params)
         )
-        timing["rerun"] = round(time.perf_counter() - began, 3)
+        rerun_s = time.perf_counter() - started
+        timing["rerun"] = round(rerun_s, 3)
+    # The files' own time is known only once written; the summary is written with them, so
+    # it carries the time up to here (pictures and files after this are a few ms).
+    timing["render"] = round(time.perf_counter() - began - video_s - rerun_s, 3)
+    timing["total"] = timing.get("total", 0.0) + added + video_s + rerun_s + timing["render"]
+    if timing["total"] > 0:
+        summary.setdefault("scans_per_second", {})["end_to_end"] = (
+            summary.get("scans_processed", 0) / timing["total"]
+        )
     return write_run_files(out_dir, trajectory, dead_reckoning, grid, summary, texture) + paths

@@ -33,6 +33,7 @@ from service.models import (
 from service.params import effective_params, stage_weights
 from service.storage import is_safe_name
 from service.zipstream import zip_stream
+from slam_core.config import RunParams
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
@@ -89,12 +90,15 @@ def create_job(
         if problem is not None:
             raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, problem)
         webhook = {"url": body.webhook_url, "state": "pending", "attempts": 0}
+    facts = dataset.get("facts", {})
+    params = effective_params(body.params, facts)
     job = jobs.create(
         owner=owner,
         dataset_id=body.dataset_id,
-        params=effective_params(body.params),
+        params=params,
         chunk_scans=chunk_scans,
-        stage_weights=stage_weights(body.params, dataset.get("facts", {})),
+        stage_weights=stage_weights(RunParams.model_validate(params), facts),
+        profile=facts.get("profile"),
         webhook=webhook,
     )
     structlog.contextvars.bind_contextvars(job_id=job["id"])

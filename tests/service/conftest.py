@@ -74,6 +74,7 @@ def service_env(
             "SLAM_STALL_AFTER_S": "15",
             "SLAM_WEBHOOK_ALLOWED_HOSTS": "127.0.0.1",
             "SLAM_WEBHOOK_BACKOFF_S": "0.5",
+            "SLAM_TEXTURE_PART_PAIRS": "3",
             "TMPDIR": str(tmp),
             "PYTHONUNBUFFERED": "1",
         }
