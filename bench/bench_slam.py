@@ -170,8 +170,11 @@ MATRIX_WORLDS = ("city", "grid", "suburb", "mixed")
 MATRIX_HZ = (20.0, 100.0)
 
 
-def matrix_config(world: str, hz: float, seed: int) -> SynthConfig:
-    """The drive of one matrix cell: ``world`` at ``hz`` with the seed's settings."""
+def matrix_config(world: str, hz: float, seed: int, knobs_by_seed: bool = True) -> SynthConfig:
+    """The drive of one matrix cell: ``world`` at ``hz`` with the seed's settings (or
+    the generator's defaults, without ``knobs_by_seed``)."""
+    if not knobs_by_seed:
+        return SynthConfig(world=world, lidar_hz=hz)  # type: ignore[arg-type]
     knobs = SEED_DRIVES[(seed - 1) % len(SEED_DRIVES)]
     config = SynthConfig(world=world, lidar_hz=hz, speed_max_mps=knobs["speed_max_mps"])  # type: ignore[arg-type]
     return config.with_wheel_error(knobs["wheel_error"]).with_gyro_bias_deg_h(
@@ -200,7 +203,10 @@ def cmd_accuracy(args: argparse.Namespace, overrides: dict[str, Any]) -> list[di
     for seed in args.seeds:
         for world in args.worlds:
             for hz in args.hz:
-                drive = ensure_drive(args.cache, duration, seed, matrix_config(world, hz, seed))
+                config = matrix_config(world, hz, seed, not args.generator_defaults)
+                # The generator's default drive keeps its cache name (and its figures).
+                default = config == SynthConfig()
+                drive = ensure_drive(args.cache, duration, seed, None if default else config)
                 r = run_one(drive, dict(overrides))
                 r.update(
                     world=world, hz=hz, seed=seed, duration_s=duration, drive=drive_truth(drive)
@@ -363,6 +369,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     parser.add_argument("--worlds", nargs="+", default=list(MATRIX_WORLDS), choices=WORLDS)
     parser.add_argument("--hz", type=float, nargs="+", default=list(MATRIX_HZ))
+    parser.add_argument(
+        "--generator-defaults",
+        action="store_true",
+        help="accuracy: drives with the generator's default speeds, wheel and gyro errors "
+        "(with --worlds city --hz 100: the drives of the accuracy figures before the matrix)",
+    )
     parser.add_argument("--only", nargs="+", help="ablation: variants whose name has one of these")
     parser.add_argument("--set", action="append", default=[], help="RunParams key=JSON value")
     parser.add_argument(
