@@ -84,12 +84,14 @@ def test_lookalike_route_passes_two_identical_intersections_and_revisits() -> No
     passes = intersection_passes(scene.city, t, scene.drive.pose_at(t)[:, :2], radius_m=10.0)
     assert len(passes) >= 2
     assert any(len(p["passes_s"]) >= 2 for p in passes)  # a true revisit
-    # Two different intersections passed in the first lap, one block apart.
-    first_lap = sorted((p["passes_s"][0], p["node"], p["xy_m"]) for p in passes)
-    (t_a, _, a_xy), (t_b, _, b_xy) = first_lap[:2]
-    a, b = np.array(a_xy), np.array(b_xy)
-    assert t_b - t_a < 30.0 and np.linalg.norm(a - b) > 50.0
-    assert layout_mismatch(scene.city, a, b, radius_m=60.0) < 1e-6
+    # Two different intersections passed in the first lap, one block apart...
+    first_lap = sorted((p["passes_s"][0], p["xy_m"]) for p in passes)
+    (t_a, a_xy), (t_b, b_xy) = first_lap[:2]
+    assert t_b - t_a < 30.0 and np.hypot(a_xy[0] - b_xy[0], a_xy[1] - b_xy[1]) > 50.0
+    # ... and every intersection of the drive has the same boxes around it.
+    a = np.array(a_xy)
+    for p in passes:
+        assert layout_mismatch(scene.city, a, np.array(p["xy_m"]), radius_m=60.0) < 1e-6
     # The same comparison tells the city's intersections apart.
     city = build_scene(1, 120.0, SynthConfig(world="city")).city
     c, d = (

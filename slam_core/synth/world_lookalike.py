@@ -2,8 +2,9 @@
 
 Every block carries the same buildings at the same places, every street segment the
 same parked cars and poles, and the streets are equally wide and equally spaced; the
-outer band is a ring of the same blocks. So every intersection looks exactly like every
-other to a 2D lidar within a block's distance (about 75 m), and a scan matcher that
+outer band is a ring of the same blocks, with the streets' stubs through it. So every
+intersection looks exactly like every other to a 2D lidar within a block's distance
+(about 75 m), and a scan matcher that
 trusts appearance alone would close a loop between two different intersections. The
 route is scripted (``LookalikeStyle.circuit``): laps round a row of blocks, so a drive
 passes several identical intersections within a minute and comes back to each one
@@ -86,7 +87,8 @@ def build_lookalike(
     sink.add_rects(np.concatenate(rows))
 
     # One street segment's kerbs (along from 0 at one crossing, across from its centre
-    # line), copied onto every segment of both axes.
+    # line), copied onto every segment of both axes, also the stubs that run on through
+    # the outer band, so the edge intersections look like the inner ones.
     w = style.street_width_m
     cars, poles = kerbside(rng, np.zeros(1), np.array([w]), np.array([0.0, style.block_m]),
                            np.array([w, w]), config.parked_cars_per_100m,
@@ -97,7 +99,7 @@ def build_lookalike(
     pole_top = rng.uniform(5.0, 9.0, len(pole_xy))
     for lines, cross, swap in ((street_y, street_x, False), (street_x, street_y, True)):
         for line in lines:
-            for start in cross[:-1]:
+            for start in np.concatenate([[cross[0] - style.block_m], cross]):
                 for xy, is_car in ((car_xy, True), (pole_xy, False)):
                     if len(xy) == 0:
                         continue
