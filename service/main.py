@@ -16,7 +16,7 @@ from service.jobs_store import api_redis_client
 from service.logs import RequestIdMiddleware, configure_logging
 from service.metrics import instrument
 from service.queue import TaskQueue
-from service.routes import datasets, health, jobs
+from service.routes import dataset_files, datasets, health, job_events, jobs, ui
 from service.settings import Settings, get_settings
 from service.storage import Storage
 from slam_core import __version__
@@ -92,4 +92,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(health.router)
     app.include_router(datasets.router)
     app.include_router(jobs.router)
+    # The web page (/ui) and the endpoints only it needs so far.
+    app.include_router(job_events.router)
+    app.include_router(dataset_files.router)
+    app.include_router(ui.router)
     return app
