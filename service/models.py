@@ -49,6 +49,15 @@ class Extent(BaseModel):
     y: list[float] = Field(description="[min, max] of the dead-reckoned y (m).")
 
 
+class ProfilePublic(BaseModel):
+    name: str = Field(description="'car' or 'indoor'.")
+    reasons: list[str]
+    facts: dict[str, float | int] = Field(
+        description="Measured on the log: scan rate, beams, beam elevation, ranges, speed."
+    )
+    applied: dict[str, Any] = Field(description="What the profile sets over the defaults.")
+
+
 class DatasetFacts(BaseModel):
     scans: int
     beams: int
@@ -59,6 +68,9 @@ class DatasetFacts(BaseModel):
     path_length_m: float
     extent: Extent
     warnings: list[str] = Field(default_factory=list)
+    profile: ProfilePublic | None = Field(
+        None, description="The run profile 'auto' picks for this log, and why."
+    )
 
 
 class DatasetPublic(BaseModel):

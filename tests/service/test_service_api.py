@@ -153,6 +153,19 @@ def test_a_carmen_log_is_a_dataset(api_url: str, storage_snapshot: None) -> None
     body = response.json()
     assert body["format"] == "carmen"
     assert (body["facts"]["scans"], body["facts"]["beams"]) == (440, 180)
+    assert body["facts"]["profile"]["name"] == "indoor"  # chosen from the log at ingest
+    # a job with no parameters runs the indoor profile; an option given wins over it
+    for given, resolution in (({}, 0.05), ({"resolution": 0.1}, 0.1)):
+        job = httpx.post(
+            f"{api_url}/v1/jobs", json={"dataset_id": body["id"], "params": given}, headers=_auth()
+        )
+        assert job.status_code == 201, job.text
+        params = job.json()["params"]
+        assert params["profile"] == "indoor" and params["resolution"] == resolution
+        assert params["correlation"] == "field" and params["update_distance"] == 0.0
+        url = f"{api_url}/v1/jobs/{job.json()['id']}"
+        httpx.post(f"{url}/cancel", headers=_auth())
+        httpx.delete(url, headers=_auth())
     assert httpx.delete(f"{api_url}/v1/datasets/{body['id']}", headers=_auth()).status_code == 204
 
 
