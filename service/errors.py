@@ -2,7 +2,7 @@
 
 - core errors (``slam_core.errors``): 422 with the core's message (file, line, field);
 - request validation: 422 naming each field and reason, never echoing the input;
-- JSON bodies are parsed strictly first (:class:`StrictJsonMiddleware`): non-finite numbers,
+- JSON bodies are parsed strictly first (``service.strict_json``): non-finite numbers,
   lone surrogates, over-long numbers and invalid UTF-8 are refused before anything could
   echo them;
 - Redis unreachable: 503 with ``Retry-After``;
@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import re
 import secrets
 from http import HTTPStatus
@@ -30,12 +29,12 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.settings import Settings
 from service.storage import StorageError
+from service.strict_json import StrictJsonMiddleware
 from slam_core.errors import ArchiveError, DatasetError, ParameterError, SlamError
 
 log = logging.getLogger("service.errors")
 
 REQUEST_ID_HEADER = "x-request-id"
-MAX_JSON_BODY = 1 << 20
 REDIS_RETRY_AFTER_S = 5
 
 
@@ -168,130 +167,6 @@ def _describe_errors(app: FastAPI, settings: Settings) -> None:
         return doc
 
     app.openapi = openapi  # type: ignore[method-assign]
-
-
-# --- strict JSON bodies --------------------------------------------------------------------
-class _BadJson(ValueError):
-    pass
-
-
-def _refuse_constant(name: str) -> float:
-    raise _BadJson(f"{name} is not a number JSON allows")
-
-
-def _finite_float(text: str) -> float | int:
-    if len(text) > 64:
-        raise _BadJson("a number longer than 64 characters")
-    value = float(text)
-    if not math.isfinite(value):
-        raise _BadJson(f"number {text[:40]} is out of range")
-    return int(value) if value.is_integer() else value
-
-
-def _bounded_int(text: str) -> int:
-    if len(text) > 64:
-        raise _BadJson("an integer longer than 64 digits")
-    return int(text)
-
-
-def _check_strings(value: object) -> None:
-    """Refuse lone surrogates anywhere (they cannot be encoded as UTF-8, so not echoed)."""
-    stack = [value]
-    while stack:
-        item = stack.pop()
-        if isinstance(item, str):
-            try:
-                item.encode("utf-8")
-            except UnicodeEncodeError:
-                raise _BadJson("a string holds a lone surrogate (\\ud800-\\udfff)") from None
-        elif isinstance(item, dict):
-            stack.extend(item.keys())
-            stack.extend(item.values())
-        elif isinstance(item, list):
-            stack.extend(item)
-
-
-def strict_json(body: bytes) -> tuple[bytes | None, str | None]:
-    """``(canonical body, None)`` for strict JSON, else ``(None, why not)``.
-
-    The canonical body writes integral numbers as integers (``5.0`` -> ``5``): JSON has one
-    number type and JSON Schema calls 5.0 an integer, while the models are strict.
-    """
-    try:
-        text = body.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        return None, f"body is not UTF-8 (byte {exc.start})"
-    try:
-        value = json.loads(
-            text,
-            parse_constant=_refuse_constant,
-            parse_float=_finite_float,
-            parse_int=_bounded_int,
-        )
-        _check_strings(value)
-        return json.dumps(value, allow_nan=False).encode(), None
-    except _BadJson as exc:
-        return None, f"invalid JSON body: {exc}"
-    except json.JSONDecodeError as exc:
-        return None, f"invalid JSON body: {exc.msg} at line {exc.lineno} column {exc.colno}"
-    except RecursionError:
-        return None, "invalid JSON body: nested too deeply"
-
-
-class StrictJsonMiddleware:
-    """Buffer JSON request bodies (at most 1 MiB) and refuse what is not strict JSON."""
-
-    def __init__(self, app: ASGIApp) -> None:
-        self.app = app
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http" or not _is_json(scope):
-            await self.app(scope, receive, send)
-            return
-        chunks: list[bytes] = []
-        size = 0
-        more = True
-        while more:
-            message = await receive()
-            if message["type"] == "http.disconnect":
-                return
-            chunk = message.get("body", b"")
-            size += len(chunk)
-            if size > MAX_JSON_BODY:
-                await _answer(scope, receive, send, 413, f"JSON body over {MAX_JSON_BODY} bytes")
-                return
-            chunks.append(chunk)
-            more = message.get("more_body", False)
-        body = b"".join(chunks)
-        if body.strip():
-            canonical, problem = strict_json(body)
-            if canonical is None:
-                await _answer(scope, receive, send, 422, str(problem))
-                return
-            body = canonical
-            headers = [(k, v) for k, v in scope["headers"] if k != b"content-length"]
-            scope = {**scope, "headers": [*headers, (b"content-length", b"%d" % len(body))]}
-        replayed = False
-
-        async def replay() -> Message:
-            nonlocal replayed
-            if replayed:
-                return await receive()
-            replayed = True
-            return {"type": "http.request", "body": body, "more_body": False}
-
-        await self.app(scope, replay, send)
-
-
-def _is_json(scope: Scope) -> bool:
-    for key, value in scope.get("headers", []):
-        if key == b"content-type":
-            return b"json" in value.lower()
-    return False
-
-
-async def _answer(scope: Scope, receive: Receive, send: Send, code: int, detail: str) -> None:
-    await JSONResponse({"detail": detail}, status_code=code)(scope, receive, send)
 
 
 # --- the last resort -----------------------------------------------------------------------

@@ -197,16 +197,24 @@ class _Tree:
                 out.write(chunk)
 
 
-def _zip_entry_count(archive: Path) -> int | None:
-    """Entries the zip's end record declares, read before zipfile lists them all."""
+def _zip_end_record(archive: Path) -> int | None:
+    """Entries the zip's end record declares (read before zipfile lists them all), after
+    checking that nothing follows the record and its comment; None when there is none."""
     with archive.open("rb") as fh:
-        # zipfile's own end-record reader (stable since Python 2); None when there is none.
+        # zipfile's own end-record reader (stable since Python 2).
         record = zipfile._EndRecData(fh)  # type: ignore[attr-defined]
-    return None if record is None else int(record[zipfile._ECD_ENTRIES_TOTAL])  # type: ignore[attr-defined]
+        end = fh.seek(0, 2)
+    if record is None:
+        return None
+    location = record[zipfile._ECD_LOCATION]  # type: ignore[attr-defined]
+    declared_end = location + zipfile.sizeEndCentDir + record[zipfile._ECD_COMMENT_SIZE]  # type: ignore[attr-defined]
+    if end > declared_end:
+        raise ArchiveError(f"has {end - declared_end} bytes after the end of the zip archive")
+    return int(record[zipfile._ECD_ENTRIES_TOTAL])  # type: ignore[attr-defined]
 
 
 def _unpack_zip(archive: Path, tree: _Tree) -> None:
-    declared = _zip_entry_count(archive)
+    declared = _zip_end_record(archive)
     if declared is not None and declared > tree.max_files:
         raise ArchiveError(f"has more than {tree.max_files} members (archive bomb?)")
     # The outer guard covers the central directory; the inner one names the member.
