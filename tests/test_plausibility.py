@@ -47,7 +47,7 @@ def _bad_png(folder: Path) -> None:
         ),
         (
             lambda d: _set_cell(d / "sensor_data/fog.csv", 7, 3, "1e300"),
-            "turn rate",
+            "half a turn",
             ("fog.csv", "line 7", "column 3"),
         ),
         (
@@ -95,3 +95,13 @@ def test_png_of_the_wrong_size_is_refused(small_dataset: Path, tmp_path: Path) -
         open_dataset(small_dataset)
     shutil.rmtree(small_dataset / "stereo_images")
     assert open_dataset(small_dataset).n_beams > 1
+
+
+def test_many_empty_scans_are_a_warning_not_a_refusal(small_dataset: Path) -> None:
+    lidar = small_dataset / "sensor_data" / "lidar.csv"
+    rows = [r.split(",") for r in lidar.read_text().splitlines()]
+    for row in rows[: len(rows) // 2]:
+        row[1:] = ["0"] * (len(row) - 1)
+    lidar.write_text("\n".join(",".join(r) for r in rows) + "\n")
+    warnings = open_dataset(small_dataset).warnings
+    assert any("have no return at all" in w for w in warnings), warnings

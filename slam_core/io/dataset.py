@@ -15,7 +15,13 @@ from slam_core.errors import ArchiveError, DatasetError
 from slam_core.io.archive import ARCHIVE_KINDS, is_archive, sniff_format, unpack_archive
 from slam_core.io.carmen import CarmenLog, is_carmen_log, read_carmen
 from slam_core.io.paramfiles import read_calibration
-from slam_core.io.plausibility import check_gyro, check_images, check_ranges, check_stamp_gaps
+from slam_core.io.plausibility import (
+    check_gyro,
+    check_images,
+    check_ranges,
+    check_stamp_gaps,
+    range_warnings,
+)
 from slam_core.io.sensors import check_finite, check_timestamps, read_csv_columns
 from slam_core.io.tum import read_tum
 from slam_core.trajectory import Trajectory
@@ -253,8 +259,9 @@ def open_dataset(path: str | Path, *, max_wheel_speed: float = DEFAULT_MAX_WHEEL
     for t_ns, name in ((lidar_t, LIDAR_FILE), (encoder_t, ENCODER_FILE), (fog_t, FOG_FILE)):
         check_stamp_gaps(t_ns, root / name)
     check_ranges(ranges, root / LIDAR_FILE)
-    check_gyro(fog_t, fog_delta, root / FOG_FILE)
+    check_gyro(fog_delta, root / FOG_FILE)
     images, warnings = list_stereo_pairs(root / "stereo_images")
+    warnings += range_warnings(ranges)
     check_images([p.left for p in images], calibration.left_camera)
     check_images([p.right for p in images], calibration.right_camera)
     gt_path = root / GROUND_TRUTH_FILE

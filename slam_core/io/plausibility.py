@@ -1,7 +1,7 @@
 """Plausibility of a dataset's values: what parses but cannot be a real drive.
 
 Each check refuses with the file, line and field (a value no sensor can give: a range of
-1e30 m, a gyro turning at 1e300 rad per sample, a timestamp hours away from its
+1e30 m, a gyro increment of 1e300 rad, a timestamp hours away from its
 neighbours, an image that is not a PNG of the calibrated size), so a job never starts on
 input its stages would fail on far from the cause.
 """
@@ -18,7 +18,7 @@ from slam_core.errors import DatasetError
 
 MAX_STAMP_GAP_S = 3600.0  # one sensor silent for an hour: a stamp from another clock
 MAX_RANGE_M = 10_000.0  # no lidar measures 10 km
-MAX_GYRO_RATE = 50.0  # rad/s (~8 turns a second) about any axis
+MAX_GYRO_STEP = float(np.pi)  # rad per sample about any axis
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
@@ -53,19 +53,23 @@ def check_ranges(ranges: np.ndarray, path: Path) -> None:
         raise DatasetError("no scan has a single return (all ranges are 0)", file=path)
 
 
-def check_gyro(t_ns: np.ndarray, delta: np.ndarray, path: Path) -> None:
-    if len(t_ns) < 2:
-        return
-    dt = np.diff(t_ns) / 1e9
-    rate = np.abs(delta[1:]) / dt[:, None]
-    bad = np.argwhere(rate > MAX_GYRO_RATE)
+def range_warnings(ranges: np.ndarray) -> list[str]:
+    """Odd but usable: many scans without a single return (a covered or failing lidar)."""
+    empty = int((~ranges.any(axis=1)).sum())
+    if empty >= 0.1 * len(ranges):
+        return [f"{empty} of {len(ranges)} lidar scans have no return at all"]
+    return []
+
+
+def check_gyro(delta: np.ndarray, path: Path) -> None:
+    """An increment beyond half a turn per sample cannot be measured (it aliases)."""
+    bad = np.argwhere(np.abs(delta) > MAX_GYRO_STEP)
     if bad.size:
         row, col = (int(v) for v in bad[0])
         raise DatasetError(
-            f"increment {delta[row + 1, col]:.3g} rad in {dt[row] * 1e3:.3g} ms is a turn "
-            f"rate of {rate[row, col]:.3g} rad/s (limit {MAX_GYRO_RATE:g})",
+            f"increment {delta[row, col]:.3g} rad in one sample is beyond half a turn",
             file=path,
-            line=row + 2,
+            line=row + 1,
             field=f"column {col + 1}",
         )
 
