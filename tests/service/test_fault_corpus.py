@@ -328,7 +328,7 @@ def test_keep_alive_survives_refusals(api_url: str) -> None:
     assert statuses == [422, 422, 401, 200]
 
 
-def test_zip_with_every_member_method_bound_to_its_checks(tiny: Path, tmp_path: Path) -> None:
+def test_a_flipped_byte_in_a_stored_zip_fails_its_crc(tiny: Path, tmp_path: Path) -> None:
     """The bytes of a stored zip are CRC-checked to the end: one flipped data byte fails."""
     from slam_core.errors import ArchiveError
     from slam_core.io.archive import unpack_archive

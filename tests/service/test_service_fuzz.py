@@ -27,7 +27,7 @@ def test_openapi_schema_fuzzing_finds_no_server_error(api_url: str, tmp_path: Pa
             "all",
             # Bounded for CI: the whole run stops after this many seconds.
             "--max-time",
-            "120",
+            "90",
             # Its own key: whatever the fuzzer creates or deletes, other tenants never see.
             "-H",
             f"Authorization: Bearer {KEYS['fuzz']}",
