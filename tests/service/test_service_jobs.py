@@ -363,7 +363,7 @@ def test_bad_input_does_not_disturb_a_running_job(
         httpx.get(f"{api_url}/v1/jobs/{job_id}/artifacts/..%5C..%5Cx", headers=auth),
         httpx.get(f"{api_url}/v1/jobs/{job_id}", headers={**auth, "X-Big": "a" * 50_000}),
     ]
-    assert [r.status_code for r in bad] == [422, 422, 404, 404, 409, 400, 431]
+    assert [r.status_code for r in bad] == [422, 422, 404, 404, 409, 422, 431]
     job = _wait_for(alice, job_id, lambda j: j["state"] == "succeeded", timeout=180)
     assert job["error"] is None
     _assert_matches_reference(alice, job_id, tmp_path, reference)
