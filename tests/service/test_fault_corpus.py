@@ -31,6 +31,8 @@ from fault_corpus import (
 from svc_harness import KEYS
 
 from service.client import SlamClient
+from slam_core.errors import ArchiveError
+from slam_core.io.archive import unpack_archive
 
 OCTET = {"Content-Type": "application/octet-stream"}
 MUST_REFUSE = (
@@ -330,9 +332,6 @@ def test_keep_alive_survives_refusals(api_url: str) -> None:
 
 def test_a_flipped_byte_in_a_stored_zip_fails_its_crc(tiny: Path, tmp_path: Path) -> None:
     """The bytes of a stored zip are CRC-checked to the end: one flipped data byte fails."""
-    from slam_core.errors import ArchiveError
-    from slam_core.io.archive import unpack_archive
-
     blob = bytearray(zip_of(tiny, method=zipfile.ZIP_STORED))
     with zipfile.ZipFile(io.BytesIO(bytes(blob))) as zf:
         info = zf.getinfo("d/sensor_data/lidar.csv")
