@@ -21,6 +21,8 @@ import redis
 from redis.backoff import ExponentialBackoff
 from redis.retry import Retry
 
+from service.stage_table import BY_NAME, DEFAULT_STAGES
+
 
 class JobState(StrEnum):
     queued = "queued"
@@ -33,11 +35,6 @@ class JobState(StrEnum):
 ACTIVE_SET = "slam:jobs:active"
 ACTIVE_STATES = frozenset({JobState.queued, JobState.running})
 TERMINAL_STATES = frozenset({JobState.succeeded, JobState.failed, JobState.canceled})
-
-# The stages of a job, in order, and their share of the progress bar. A stage joins by
-# adding its name here and a step function in worker.stages.
-DEFAULT_STAGES: tuple[str, ...] = ("slam", "texture", "render")
-STAGE_WEIGHTS: dict[str, float] = {"slam": 0.7, "texture": 0.2, "render": 0.1}
 
 
 def now_iso() -> str:
@@ -106,6 +103,13 @@ _RAISE = """
 local current = redis.call('hget', KEYS[1], ARGV[1])
 if current and tonumber(current) < tonumber(ARGV[2]) then
   redis.call('hset', KEYS[1], ARGV[1], ARGV[2])
+  return 1
+end
+return 0
+"""
+_MARK_PART = """
+if redis.call('sadd', KEYS[1], ARGV[1]) == 1 then
+  redis.call('rpush', KEYS[2], ARGV[2])
   return 1
 end
 return 0
@@ -194,7 +198,10 @@ class JobStore:
             "steps_done": 0,
             "stage_step0": 0,
             "enqueued_step": 0,
+            "parts_total": 0,
+            "parts_done": 0,
             "compute_s": 0.0,
+            "timings_s": {},
             "eta_s": None,
             "created_at": stamp,
             "started_at": None,
@@ -235,8 +242,8 @@ class JobStore:
     def forget_active(self, job_id: str) -> None:
         self.r.srem(ACTIVE_SET, job_id)
 
-    def raise_counter(self, job_id: str, name: str, value: int) -> None:
-        """Set an integer field to ``value`` unless it is already larger."""
+    def raise_counter(self, job_id: str, name: str, value: float) -> None:
+        """Set a numeric field to ``value`` unless it is already larger."""
         self.r.eval(_RAISE, 1, self.key(job_id), name, value)
 
     def for_owner(self, owner: str, state: str | None = None) -> list[dict[str, Any]]:
@@ -254,7 +261,12 @@ class JobStore:
 
     def delete(self, job: dict[str, Any]) -> None:
         pipe = self.r.pipeline()
-        pipe.delete(self.key(job["id"]), self.chunk_log_key(job["id"]), self.claim_key(job["id"]))
+        pipe.delete(
+            self.key(job["id"]),
+            self.chunk_log_key(job["id"]),
+            self.claim_key(job["id"]),
+            self.parts_key(job["id"]),
+        )
         pipe.zrem(self.owner_index(job["owner"]), job["id"])
         pipe.srem(self.dataset_index(job["dataset_id"]), job["id"])
         pipe.srem(ACTIVE_SET, job["id"])
@@ -275,6 +287,23 @@ class JobStore:
 
     def chunk_log_length(self, job_id: str) -> int:
         return int(self.r.llen(self.chunk_log_key(job_id)))
+
+    # --- the done markers of a fanned-out stage's parts ----------------------------------
+    @staticmethod
+    def parts_key(job_id: str) -> str:
+        return f"slam:job:{job_id}:parts"
+
+    def mark_part_done(self, job_id: str, part: int, log_entry: dict[str, Any]) -> bool:
+        """Record part ``part`` as done and append ``log_entry`` to the chunk log, both or
+        neither (one script); False when it already was done (a duplicate)."""
+        keys = (self.parts_key(job_id), self.chunk_log_key(job_id))
+        return bool(self.r.eval(_MARK_PART, 2, *keys, part, json.dumps(log_entry)))
+
+    def parts_done(self, job_id: str) -> set[int]:
+        return {int(p) for p in cast(set[str], self.r.smembers(self.parts_key(job_id)))}
+
+    def clear_parts(self, job_id: str) -> None:
+        self.r.delete(self.parts_key(job_id))
 
     # --- the per-job lock --------------------------------------------------------------
     @staticmethod
@@ -310,8 +339,8 @@ class JobStore:
 
 
 def overall_progress(stages: list[str], stage: str | None, stage_fraction: float) -> float:
-    """Percent done over all stages, each weighted by ``STAGE_WEIGHTS``."""
-    weights = [STAGE_WEIGHTS.get(s, 0.05) for s in stages]
+    """Percent done over all stages, each weighted by its row of the stage table."""
+    weights = [BY_NAME[s].weight if s in BY_NAME else 0.05 for s in stages]
     total = sum(weights) or 1.0
     if stage is None or stage not in stages:
         return 0.0

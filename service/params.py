@@ -10,6 +10,7 @@ from __future__ import annotations
 from typing import Any
 
 from slam_core.config import RunParams
+from slam_core.profiles import apply_profile
 
 # Expected seconds per unit of work on the reference machine (bench/bench_eta.py measures
 # them): the ETA scales them by the speed the job shows, so only their ratios matter.
@@ -19,9 +20,21 @@ SECONDS_RENDER_BASE = 2.0
 SECONDS_PER_FRAME = 0.05
 
 
-def effective_params(params: RunParams) -> dict[str, Any]:
-    """Every field of the run parameters after defaults, as JSON values."""
-    return params.model_dump(mode="json")
+def effective_params(params: RunParams, facts: dict[str, Any]) -> dict[str, Any]:
+    """Every field of the run parameters after the profile and the defaults, as JSON.
+
+    The profile is the request's, or for 'auto' the one chosen from the dataset at ingest
+    (``facts['profile']``); options the request set win over it. A dataset stored before
+    profiles existed has no choice in its facts: its record keeps only the fields given,
+    and the worker chooses from the data.
+    """
+    name = params.profile
+    if name == "auto":
+        name = (facts.get("profile") or {}).get("name", "auto")
+    if name == "auto":
+        return params.model_dump(mode="json", exclude_unset=True)
+    effective, _ = apply_profile(params, name)
+    return effective.model_dump(mode="json")
 
 
 def stage_weights(params: RunParams, facts: dict[str, Any]) -> dict[str, float]:

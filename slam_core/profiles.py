@@ -16,12 +16,27 @@ with the defaults.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from slam_core.config import RunParams
-from slam_core.engine import SlamInputs
+from slam_core.io.dataset import Dataset
+from slam_core.motion import odometry_of
+from slam_core.trajectory import Trajectory
+
+
+class LogInputs(Protocol):
+    """What the facts are measured on (``engine.SlamInputs`` is one)."""
+
+    @property
+    def scan_t(self) -> np.ndarray: ...
+    @property
+    def ranges(self) -> np.ndarray: ...
+    @property
+    def odometry(self) -> Trajectory: ...
+    def beam_directions(self) -> np.ndarray: ...
+
 
 # What differs from RunParams' defaults (the car profile) for an indoor laser log: the
 # settings bench/bench_carmen.py measured on the Intel and ACES logs.
@@ -79,7 +94,7 @@ class ProfileChoice:
         }
 
 
-def log_facts(inputs: SlamInputs) -> LogFacts:
+def log_facts(inputs: LogInputs) -> LogFacts:
     """Scan rate, beam geometry, range and speed of the engine's inputs.
 
     Speed comes from the odometry (encoders + gyro, or the log's odometry), over the
@@ -144,7 +159,7 @@ def apply_profile(params: RunParams, name: str) -> tuple[RunParams, dict[str, An
     return RunParams.model_validate(values), applied
 
 
-def resolve(params: RunParams, inputs: SlamInputs) -> tuple[RunParams, ProfileChoice]:
+def resolve(params: RunParams, inputs: LogInputs) -> tuple[RunParams, ProfileChoice]:
     """The effective parameters of a run over ``inputs`` and the profile choice.
 
     ``params.profile`` 'auto' chooses from the data; 'car' or 'indoor' forces one.
@@ -156,3 +171,30 @@ def resolve(params: RunParams, inputs: SlamInputs) -> tuple[RunParams, ProfileCh
         name, reasons = params.profile, ("set by the user",)
     effective, applied = apply_profile(params, name)
     return effective, ProfileChoice(name, reasons, facts, applied)
+
+
+@dataclass(frozen=True)
+class _DatasetView:
+    """A dataset seen as :class:`LogInputs` without building the engine's inputs."""
+
+    scan_t: np.ndarray
+    ranges: np.ndarray
+    odometry: Trajectory
+    angles: np.ndarray
+    rotation: np.ndarray
+
+    def beam_directions(self) -> np.ndarray:
+        d = np.stack([np.cos(self.angles), np.sin(self.angles), np.zeros_like(self.angles)], 1)
+        return np.asarray(d @ self.rotation.T)
+
+
+def dataset_profile(dataset: Dataset, odometry: Trajectory | None = None) -> ProfileChoice:
+    """The profile 'auto' picks for ``dataset`` (what ``slam info`` and the service show)."""
+    view = _DatasetView(
+        dataset.lidar_t,
+        dataset.lidar_ranges,
+        odometry_of(dataset) if odometry is None else odometry,
+        np.asarray(dataset.beam_angles(), dtype=np.float64),
+        np.asarray(dataset.calibration.vehicle_to_lidar.rotation, dtype=np.float64),
+    )
+    return resolve(RunParams(), view)[1]

@@ -33,8 +33,9 @@ def summarise(
     """summary.json: parameters, dataset facts, timings, filter statistics, errors."""
     traj, grid, stats = result
     dr = Trajectory(traj.t_ns.copy(), odometry.interpolate(traj.t_ns))
-    engine_s = timings.get("engine", 0.0)
-    total_s = sum(timings.values())
+    engine_s = timings.get("engine", 0.0)  # the filter alone
+    # Wall-clock spans of fanned-out stages (``*_wall``) overlap the others: not summed.
+    total_s = sum(v for k, v in timings.items() if not k.endswith("_wall"))
     summary: dict[str, Any] = {
         "params": params.model_dump(),
         "dataset": dataset_facts(dataset),

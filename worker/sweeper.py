@@ -23,17 +23,32 @@ from datetime import UTC, datetime
 from typing import Any
 
 from service.jobs_store import TERMINAL_STATES, JobState
-from worker.runner import WorkerContext
+from worker.runner import WorkerContext, in_fan_out, part_lock_id
 
 log = logging.getLogger(__name__)
 
 SWEEP_LOCK = "slam:sweeper:lock"
 
 
+def _orphaned_part(ctx: WorkerContext, job: dict[str, Any]) -> int | None:
+    """A part of a fanned-out stage whose worker died inside it (its lock expired, its
+    claim remains), or None."""
+    if not in_fan_out(job):
+        return None
+    s0, done = int(job["stage_step0"]), ctx.jobs.parts_done(job["id"])
+    for part in range(int(job["parts_total"])):
+        if part not in done and ctx.jobs.take_orphan(part_lock_id(job["id"], s0 + part)):
+            return part
+    return None
+
+
 def _why_resend(ctx: WorkerContext, job: dict[str, Any], stall_after_s: float) -> str | None:
     job_id = job["id"]
     if ctx.jobs.take_orphan(job_id):
         return "its worker died during a step"
+    part = _orphaned_part(ctx, job)
+    if part is not None:  # step steps_done (part 0), run or as a duplicate, re-sends it
+        return f"its worker died during part {part}"
     if ctx.jobs.is_locked(job_id):
         return None  # a step is running (its heartbeat keeps the lock)
     age = (datetime.now(UTC) - datetime.fromisoformat(job["updated_at"])).total_seconds()
