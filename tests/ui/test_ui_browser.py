@@ -22,6 +22,7 @@ from typing import Any
 import httpx
 import pytest
 from pagekit import PageWatch, colour_counts, login, shot
+from shared_paths import CARMEN
 from svc_harness import KEYS, Worker
 
 from service.client import SlamClient
@@ -343,3 +344,35 @@ def test_second_key_sees_nothing_of_the_first(
     for log in logs:
         text = log.read_text(errors="replace")
         assert ALICE not in text and BOB not in text, f"a key is in {log.name}"
+
+
+def test_form_shows_the_profile_chosen_from_the_data(browser: Any, api_url: str) -> None:
+    """A real indoor laser log: the form's effective parameters are those of the profile
+    'auto' picks for it (the dataset's facts), except what the user sets."""
+    log = CARMEN / "aces-corrected.log.gz"
+    if not log.is_file():
+        pytest.fail(f"the shared CARMEN logs are missing: {log}")
+    with SlamClient(api_url, ALICE) as alice:
+        dataset = alice.upload(log, name="aces")
+    profile = dataset["facts"]["profile"]
+    assert profile["name"] == "indoor" and profile["applied"]["resolution"] == 0.05
+    context = browser.new_context(viewport={"width": 1280, "height": 900})
+    page = context.new_page()
+    watch = PageWatch.attach(page)
+    login(page, api_url, ALICE, f"#/new/{dataset['id']}")
+    page.wait_for_selector("#param-form [data-row='particles']")
+    assert "indoor" in (page.text_content("[data-facts]") or "")
+    effective = json.loads(page.text_content("#effective-params") or "{}")
+    assert effective["profile"] == "indoor"
+    assert {k: effective[k] for k in profile["applied"]} == profile["applied"]
+    assert "picked by 'auto'" in (page.text_content("#profile-note") or "")
+    # What the user sets wins over the profile, and is sent.
+    page.click("details[data-group='Occupancy grid'] > summary")
+    page.fill("#param-resolution", "0.1")
+    effective = json.loads(page.text_content("#effective-params") or "{}")
+    assert effective["resolution"] == 0.1 and effective["max_range"] == 40.0
+    body = json.loads(page.text_content("#request-body") or "{}")
+    assert body["params"] == {"resolution": 0.1}
+    shot(page, "10-indoor-profile")
+    watch.assert_clean(ALICE)
+    context.close()

@@ -24,7 +24,7 @@ const GROUPS = [
   ['Motion noise', ['noise_xy_frac', 'noise_yaw_frac', 'noise_yaw_per_m', 'noise_xy_floor', 'noise_yaw_floor']],
   ['Updates and bad input', ['update_distance', 'update_yaw', 'max_speed', 'max_yaw_rate']],
   ['Loop closure (pose-graph back end)', ['loop_closure', 'loop_closure_keyframe', 'loop_closure_max_nodes']],
-  ['Frames and video', ['frame_every', 'frame_max_side', 'video', 'video_fps']],
+  ['Frames, video and recording', ['frame_every', 'frame_max_side', 'video', 'video_fps', 'rerun']],
 ];
 const GROUP_OF = new Map(GROUPS.flatMap(([group, names]) => names.map((n) => [n, group])));
 // Groups in this order: the table's, then nested models (texture, ...), then the rest.

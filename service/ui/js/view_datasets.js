@@ -14,6 +14,7 @@ export function factsTable(dataset) {
     ['ground truth', f.has_ground_truth ? 'yes' : 'no'],
     ['path length (odometry)', `${f.path_length_m.toFixed(1)} m`],
     ['extent (odometry)', `x ${f.extent.x.map((v) => v.toFixed(1)).join(' … ')} m, y ${f.extent.y.map((v) => v.toFixed(1)).join(' … ')} m`],
+    ['run profile (auto)', f.profile ? `${f.profile.name}: ${(f.profile.reasons || []).join('; ')}` : '–'],
     ['size', formatBytes(dataset.size_bytes)],
     ['sha256', dataset.sha256],
   ];

@@ -36,17 +36,31 @@ export function newJobView(root, datasetId, fromJob) {
   let paramForm = null;
   const datasets = new Map();
 
+  // A run profile (RunParams.profile) sets the fields not sent. The dataset's facts say
+  // which one 'auto' picks for it, why, and what it sets (chosen at ingest).
+  function applyProfile(params, all) {
+    if (!('profile' in all)) return 'Defaults and your changes.';
+    const chosen = datasets.get(select.value)?.facts?.profile;
+    const auto = all.profile === 'auto';
+    const wanted = auto ? chosen?.name : all.profile;
+    if (!chosen || wanted !== chosen.name) {
+      return `Defaults and your changes. Profile '${all.profile}' sets its values on the fields ` +
+        'you did not set when the job starts (not shown here); the results say what it set.';
+    }
+    const set = Object.entries(chosen.applied || {}).filter(([name]) => !(name in params));
+    for (const [name, value] of set) all[name] = value;
+    all.profile = chosen.name;
+    const what = set.length ? set.map(([k, v]) => `${k} = ${JSON.stringify(v)}`).join(', ') : 'nothing over the defaults';
+    return `Profile '${chosen.name}'${auto ? ", picked by 'auto' for this dataset" : ''} ` +
+      `(${(chosen.reasons || []).join('; ')}) sets ${what}; with your changes and the defaults:`;
+  }
+
   function update() {
     if (!paramForm) return null;
     const { params, effective: all, top, errors } = paramForm.read();
     const request = { dataset_id: select.value, params, ...top };
+    profileNote.textContent = applyProfile(params, all);
     effective.textContent = JSON.stringify(all, null, 2);
-    // A run profile (RunParams.profile) fills the fields not sent from the data itself.
-    profileNote.textContent = 'profile' in all
-      ? `Defaults and your changes. With profile '${all.profile}', the fields you did not set ` +
-        "may be set by the profile when the job starts ('auto' picks it from the log); " +
-        'the results say which profile ran, why, and what it set.'
-      : 'Defaults and your changes.';
     body.textContent = JSON.stringify(request, null, 2);
     submit.disabled = errors.length > 0 || !select.value;
     return { request, errors };
