@@ -11,12 +11,16 @@ from typing import Any
 
 from slam_core.config import RunParams
 
-# Expected seconds per unit of work on the reference machine (bench/bench_eta.py measures
-# them): the ETA scales them by the speed the job shows, so only their ratios matter.
-SECONDS_PER_SCAN_PER_100_PARTICLES = 1.0 / 900.0
-SECONDS_PER_PAIR = 1.0
-SECONDS_RENDER_BASE = 2.0
-SECONDS_PER_FRAME = 0.05
+# Expected seconds per unit of work, measured in one run of bench/bench_eta.py (90 s
+# stereo drive, 2026-12-15, a loaded machine): slam 50 s for 9000 scans, texture 269 s for
+# 90 pairs, render 69 s. The ETA scales them by the speed the job shows, so only their
+# ratios matter. Render grows with the texture (its files, the overlay, the points) and
+# the frames (the video).
+SECONDS_PER_SCAN_PER_100_PARTICLES = 5.6e-3
+SECONDS_PER_PAIR = 3.0
+SECONDS_RENDER_BASE = 3.0
+SECONDS_RENDER_PER_FRAME = 0.5
+SECONDS_RENDER_PER_PAIR = 0.6
 
 
 def effective_params(params: RunParams) -> dict[str, Any]:
@@ -36,5 +40,10 @@ def stage_weights(params: RunParams, facts: dict[str, Any]) -> dict[str, float]:
     return {
         "slam": round(slam, 3),
         "texture": round(pairs * SECONDS_PER_PAIR, 3),
-        "render": round(SECONDS_RENDER_BASE + frames * SECONDS_PER_FRAME, 3),
+        "render": round(
+            SECONDS_RENDER_BASE
+            + frames * SECONDS_RENDER_PER_FRAME
+            + pairs * SECONDS_RENDER_PER_PAIR,
+            3,
+        ),
     }
