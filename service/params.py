@@ -11,16 +11,17 @@ from typing import Any
 
 from slam_core.config import RunParams
 
-# Expected seconds per unit of work, measured in one run of bench/bench_eta.py (90 s
-# stereo drive, 2026-12-15, a loaded machine): slam 50 s for 9000 scans, texture 269 s for
-# 90 pairs, render 69 s. The ETA scales them by the speed the job shows, so only their
-# ratios matter. Render grows with the texture (its files, the overlay, the points) and
-# the frames (the video).
+# Expected seconds per unit of work, from bench/bench_eta.py (90 s stereo drive: 9000
+# scans, 90 pairs, 19 frames; three runs on 2026-12-15 at load average 20-27 on 2 cores,
+# bench/RESULTS.md): seconds per pair over seconds per scan 538, 180 and 512 (idle, from
+# bench_products.py: 462), render over texture 0.26, 0.13, 0.16. The ETA scales them by
+# the speed the job shows, so only their ratios matter; these are the medians. Render
+# grows with the texture (its files, the overlay, the points) and the frames (the video).
 SECONDS_PER_SCAN_PER_100_PARTICLES = 5.6e-3
-SECONDS_PER_PAIR = 3.0
+SECONDS_PER_PAIR = 2.8
 SECONDS_RENDER_BASE = 3.0
 SECONDS_RENDER_PER_FRAME = 0.5
-SECONDS_RENDER_PER_PAIR = 0.6
+SECONDS_RENDER_PER_PAIR = 0.35
 
 
 def effective_params(params: RunParams) -> dict[str, Any]:

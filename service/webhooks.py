@@ -59,10 +59,14 @@ def verify(secret: str, body: bytes, header: str, max_age_s: float = 300.0) -> b
 
 def refusal(url: str, settings: Settings) -> str | None:
     """Why ``url`` may not be called (None: it may)."""
-    parts = urlsplit(url)
+    try:
+        parts = urlsplit(url)
+        host = (parts.hostname or "").lower()
+        _ = parts.port  # raises on a port out of range
+    except ValueError as exc:  # e.g. an unclosed IPv6 bracket, port 99999
+        return f"webhook_url: not a URL: {exc}"
     if parts.scheme not in ("http", "https"):
         return f"webhook_url: must be http or https, got {parts.scheme or 'none'!r}"
-    host = (parts.hostname or "").lower()
     allowed = [h.lower() for h in settings.webhook_allowed_hosts]
     if host not in allowed:
         listed = ", ".join(allowed) if allowed else "none: webhooks are off"
@@ -117,7 +121,7 @@ def send_webhook(
             record["artifacts"] = job.get("artifacts") or []  # names, sizes, SHA-256
             status = deliver(url, record, webhook_secret(key), settings.webhook_timeout_s)
             error = None if 200 <= status < 300 else f"HTTP {status}"
-        except httpx.HTTPError as exc:
+        except (httpx.HTTPError, httpx.InvalidURL) as exc:
             error = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
     retry = error is not None and problem is None and attempt < settings.webhook_max_attempts
     hook.update(attempts=attempt, last_status=status, last_error=error)

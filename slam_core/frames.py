@@ -87,7 +87,7 @@ def render_frame(
 
     if len(path_xy) >= 2 and img.size:
         cv2.polylines(
-            img, [to_px(path_xy).reshape(-1, 1, 2)], False, COLOURS["path"], 1, lineType=cv2.LINE_AA
+            img, [to_px(path_xy).reshape(-1, 1, 2)], False, COLOURS["path"], 2, lineType=cv2.LINE_AA
         )
     if particles is not None and img.size:
         for x, y in to_px(particles[:, :2]):
