@@ -111,7 +111,9 @@ def cmd_submit(args: argparse.Namespace) -> int:
         bar, update = _bytes_bar("upload", args.quiet)
         with bar:
             dataset = client.upload(Path(args.dataset), name=args.name, progress=update)
-        job = client.create_job(dataset["id"], params, chunk_scans=args.chunk_scans)
+        job = client.create_job(
+            dataset["id"], params, chunk_scans=args.chunk_scans, webhook_url=args.webhook_url
+        )
         print(f"dataset {dataset['id']}  job {job['id']}", file=sys.stderr)
         if not args.wait:
             print(job["id"])
@@ -193,6 +195,12 @@ def add_client_commands(subparsers: Any) -> None:
     p.add_argument("--name", metavar="NAME", default=None, help="label of the dataset")
     p.add_argument(
         "--chunk-scans", metavar="N", type=int, default=None, help="scans per worker task"
+    )
+    p.add_argument(
+        "--webhook-url",
+        metavar="URL",
+        default=None,
+        help="the server POSTs the signed job record here when the job ends",
     )
     p.add_argument("--wait", action="store_true", help="follow the job until it ends")
     p.add_argument(

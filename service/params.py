@@ -12,16 +12,16 @@ from typing import Any
 from slam_core.config import RunParams
 
 # Expected seconds per unit of work, from bench/bench_eta.py (90 s stereo drive: 9000
-# scans, 90 pairs, 19 frames; three runs on 2026-12-15 at load average 20-27 on 2 cores,
-# bench/RESULTS.md): seconds per pair over seconds per scan 538, 180 and 512 (idle, from
-# bench_products.py: 462), render over texture 0.26, 0.13, 0.16. The ETA scales them by
-# the speed the job shows, so only their ratios matter; these are the medians. Render
+# scans, 90 pairs, 19 frames; four runs on 2026-12-15 at load average 20-27 on 2 cores,
+# bench/RESULTS.md): seconds per pair over seconds per scan 538, 180, 512, 249 (idle, from
+# bench_products.py: 462), render over texture 0.26, 0.13, 0.16, 0.10. The ETA scales them
+# by the speed the job shows, so only their ratios matter; these are the medians. Render
 # grows with the texture (its files, the overlay, the points) and the frames (the video).
 SECONDS_PER_SCAN_PER_100_PARTICLES = 5.6e-3
-SECONDS_PER_PAIR = 2.8
+SECONDS_PER_PAIR = 2.1
 SECONDS_RENDER_BASE = 3.0
 SECONDS_RENDER_PER_FRAME = 0.5
-SECONDS_RENDER_PER_PAIR = 0.35
+SECONDS_RENDER_PER_PAIR = 0.2
 
 
 def effective_params(params: RunParams) -> dict[str, Any]:
