@@ -17,6 +17,8 @@ x-slam-env: &slam-env
   SLAM_STALL_AFTER_S: ${SLAM_STALL_AFTER_S:-900}
   SLAM_SWEEP_INTERVAL_S: ${SLAM_SWEEP_INTERVAL_S:-30}
   SLAM_LOCK_TTL_S: ${SLAM_LOCK_TTL_S:-30}
+  # Hosts a job's webhook_url may name (comma separated); empty: webhooks refused.
+  SLAM_WEBHOOK_ALLOWED_HOSTS: ${SLAM_WEBHOOK_ALLOWED_HOSTS:-}
 
 services:
   redis:

@@ -184,7 +184,7 @@ def test_submit_wait_download_with_the_cli(
     assert downloaded.returncode == 0, downloaded.stderr
     assert sorted(p.name for p in again.iterdir()) == sorted(p.name for p in out.iterdir())
     bad_key = _slam("status", job_id, "--server", api_url, "--key", "nope", env=env)
-    assert bad_key.returncode == 2 and "401" in bad_key.stderr
+    assert bad_key.returncode == 3 and "401" in bad_key.stderr  # the server refused the key
 
 
 def test_worker_killed_mid_job_resumes_to_identical_artefacts(
