@@ -12,12 +12,17 @@ from typing import Any
 from slam_core.config import RunParams
 from slam_core.profiles import apply_profile
 
-# Expected seconds per unit of work on the reference machine (bench/bench_eta.py measures
-# them): the ETA scales them by the speed the job shows, so only their ratios matter.
-SECONDS_PER_SCAN_PER_100_PARTICLES = 1.0 / 900.0
-SECONDS_PER_PAIR = 1.0
-SECONDS_RENDER_BASE = 2.0
-SECONDS_PER_FRAME = 0.05
+# Expected seconds per unit of work, from bench/bench_eta.py (90 s stereo drive: 9000
+# scans, 90 pairs, 19 frames; four runs on 2026-12-15 at load average 20-27 on 2 cores,
+# bench/RESULTS.md): seconds per pair over seconds per scan 538, 180, 512, 249 (idle, from
+# bench_products.py: 462), render over texture 0.26, 0.13, 0.16, 0.10. The ETA scales them
+# by the speed the job shows, so only their ratios matter; these are the medians. Render
+# grows with the texture (its files, the overlay, the points) and the frames (the video).
+SECONDS_PER_SCAN_PER_100_PARTICLES = 5.6e-3
+SECONDS_PER_PAIR = 2.1
+SECONDS_RENDER_BASE = 3.0
+SECONDS_RENDER_PER_FRAME = 0.5
+SECONDS_RENDER_PER_PAIR = 0.2
 
 
 def effective_params(params: RunParams, facts: dict[str, Any]) -> dict[str, Any]:
@@ -49,5 +54,10 @@ def stage_weights(params: RunParams, facts: dict[str, Any]) -> dict[str, float]:
     return {
         "slam": round(slam, 3),
         "texture": round(pairs * SECONDS_PER_PAIR, 3),
-        "render": round(SECONDS_RENDER_BASE + frames * SECONDS_PER_FRAME, 3),
+        "render": round(
+            SECONDS_RENDER_BASE
+            + frames * SECONDS_RENDER_PER_FRAME
+            + pairs * SECONDS_RENDER_PER_PAIR,
+            3,
+        ),
     }
