@@ -56,8 +56,15 @@ def test_stage_accounts_add_up() -> None:
 
 def test_effective_params_and_stage_weights_follow_the_facts() -> None:
     params = RunParams(particles=50, max_scans=1000, frame_every=0)
-    assert effective_params(params) == RunParams(**effective_params(params)).model_dump(mode="json")
-    assert effective_params(params)["texture"]["enabled"] is True
+    car = {"profile": {"name": "car"}}
+    effective = effective_params(params, car)
+    assert effective == RunParams(**effective).model_dump(mode="json")
+    assert effective["texture"]["enabled"] is True and effective["profile"] == "car"
+    # the indoor profile chosen at ingest fills the fields the request left unset
+    indoor = effective_params(params, {"profile": {"name": "indoor"}})
+    assert indoor["resolution"] == 0.05 and indoor["particles"] == 50
+    # a dataset without a profile choice: only the given fields, the worker chooses
+    assert effective_params(params, {}) == {"particles": 50, "max_scans": 1000, "frame_every": 0}
     weights = stage_weights(params, {"scans": 5000, "images": 40})
     no_images = stage_weights(params, {"scans": 5000, "images": 0})
     assert weights["slam"] == no_images["slam"] > 0  # 1000 scans (max_scans) at 50 particles
