@@ -9,6 +9,7 @@ import shutil
 import socket
 import stat
 import tarfile
+import time
 import zipfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -74,7 +75,9 @@ def storage_snapshot(storage_root: Path, service_env: dict[str, str]) -> Iterato
     yield
     assert sorted(p.name for p in (storage_root / "tmp").iterdir()) == []
     assert {p.name for p in outside.iterdir()} == before
-    assert list(Path(service_env["TMPDIR"]).iterdir()) == []
+    # pymp-*: multiprocessing's own folder for the ingest validator's pool, removed at exit
+    left = [q for q in Path(service_env["TMPDIR"]).iterdir() if not q.name.startswith("pymp-")]
+    assert left == []
 
 
 # --- health, docs, access -------------------------------------------------------------------
@@ -165,7 +168,11 @@ def test_a_carmen_log_is_a_dataset(api_url: str, storage_snapshot: None) -> None
         assert params["correlation"] == "field" and params["update_distance"] == 0.0
         url = f"{api_url}/v1/jobs/{job.json()['id']}"
         httpx.post(f"{url}/cancel", headers=_auth())
-        httpx.delete(url, headers=_auth())
+        deadline = time.monotonic() + 60  # a worker may have taken it: canceled within a step
+        while httpx.get(url, headers=_auth()).json()["state"] not in ("canceled", "failed"):
+            assert time.monotonic() < deadline, "the job was not canceled"
+            time.sleep(0.5)
+        assert httpx.delete(url, headers=_auth()).status_code == 204
     assert httpx.delete(f"{api_url}/v1/datasets/{body['id']}", headers=_auth()).status_code == 204
 
 
