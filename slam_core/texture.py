@@ -486,22 +486,23 @@ class TextureMap:
         if not self.sums:
             return np.zeros((0, 0, 3), np.uint8), np.zeros((0, 0), bool), (0.0, 0.0)
         i0, j0, i1, j1 = self.extent_cells()
-        sums = np.zeros((i1 - i0, j1 - j0, 3))
-        counts = np.zeros((i1 - i0, j1 - j0))
+        # Tile by tile into uint8: a city's texture has tens of millions of cells, whose
+        # float sums at once would take gigabytes.
+        mean = np.zeros((i1 - i0, j1 - j0, 3), np.uint8)
+        covered = np.zeros((i1 - i0, j1 - j0), bool)
         t = self.tile
         for (ti, tj), s in self.sums.items():
             a, b = ti * t - i0, tj * t - j0
-            sums[a : a + t, b : b + t] = s.reshape(t, t, 3)
-            counts[a : a + t, b : b + t] = self.counts[(ti, tj)].reshape(t, t)
-        covered = counts > 0
-        mean = np.zeros_like(sums)
-        mean[covered] = sums[covered] / counts[covered, None]
+            counts = self.counts[(ti, tj)].reshape(t, t)
+            seen = counts > 0
+            tile = np.zeros((t, t, 3))
+            tile[seen] = s.reshape(t, t, 3)[seen] / counts[seen, None]
+            mean[a : a + t, b : b + t] = np.clip(np.rint(tile), 0, 255).astype(np.uint8)
+            covered[a : a + t, b : b + t] = seen
         # Array index (i = x, j = y) to image (row = -y, col = x).
-        image = np.transpose(mean, (1, 0, 2))[::-1]
-        mask = covered.T[::-1]
         return (
-            np.clip(np.rint(image), 0, 255).astype(np.uint8),
-            mask,
+            np.ascontiguousarray(np.transpose(mean, (1, 0, 2))[::-1]),
+            covered.T[::-1],
             (i0 * self.resolution, j0 * self.resolution),
         )
 
