@@ -52,7 +52,9 @@ def main() -> None:
         generate_drive(drive, args.duration, args.seed, config=SynthConfig(stereo_images=True))
         bare = run(drive, Path(tmp) / "bare", {"frame_every": 0, "texture": {"enabled": False}})
         full = run(drive, Path(tmp) / "full", {})
-    eb, ef = bare["timings_s"]["engine"], full["timings_s"]["engine"]
+    # ``engine`` is the filter alone; the frames drawn inside its loop have their own figure.
+    eb = bare["timings_s"]["engine"] + bare["timings_s"].get("frames", 0.0)
+    ef = full["timings_s"]["engine"] + full["timings_s"].get("frames", 0.0)
     tex, tf = full["texture"], full["timings_s"]
     print(
         f"drive: {args.duration:.0f} s, seed {args.seed}, {full['scans_processed']} scans, "
