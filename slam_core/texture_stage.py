@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -51,6 +52,14 @@ def read_raw(path: Path) -> np.ndarray:
             file=path,
         )
     return raw
+
+
+def _read_pair(pair: tuple[int, Path, Path]) -> tuple[np.ndarray, np.ndarray] | DatasetError:
+    """Both raw images of a pair, or the error naming the bad one."""
+    try:
+        return read_raw(pair[1]), read_raw(pair[2])
+    except DatasetError as exc:
+        return exc
 
 
 class TextureBuilder:
@@ -120,19 +129,25 @@ class TextureBuilder:
         end = self.total if max_pairs is None else min(self.total, self.done + max_pairs)
         start = self.done
         view = self.view()
-        for t_ns, left_path, right_path in self.pairs[start:end]:
-            began = time.perf_counter()
-            try:
-                left, right = read_raw(left_path), read_raw(right_path)
-            except DatasetError as exc:  # one bad image must not sink the run
-                self.skipped.append(str(exc))
-            else:
-                self._add_pair(view, left, right, t_ns)
-            self.done += 1
-            self.processed += 1
-            self.seconds += time.perf_counter() - began
-            if progress is not None:
-                progress(1)
+        todo = self.pairs[start:end]
+        # The next pair's PNGs decode on a thread (OpenCV releases the GIL) while this pair
+        # is matched: the decoding is most of what the stage adds to its matcher.
+        with ThreadPoolExecutor(max_workers=1) as reader:
+            ahead = reader.submit(_read_pair, todo[0]) if todo else None
+            for k, (t_ns, _, _) in enumerate(todo):
+                began = time.perf_counter()
+                assert ahead is not None
+                pair = ahead.result()
+                ahead = reader.submit(_read_pair, todo[k + 1]) if k + 1 < len(todo) else None
+                if isinstance(pair, DatasetError):  # one bad image must not sink the run
+                    self.skipped.append(str(pair))
+                else:
+                    self._add_pair(view, pair[0], pair[1], t_ns)
+                self.done += 1
+                self.processed += 1
+                self.seconds += time.perf_counter() - began
+                if progress is not None:
+                    progress(1)
         return end - start
 
     def _add_pair(self, view: RoadView, left: np.ndarray, right: np.ndarray, t_ns: int) -> None:
