@@ -2,7 +2,8 @@
 # API and a scalable pool of workers sharing one storage volume.
 #   docker compose up --wait                   # all healthy, API on ${SLAM_PORT:-8000}
 #   docker compose up --wait --scale worker=3  # more workers
-#   docker compose --profile monitoring up -d  # plus Flower on ${FLOWER_PORT:-5555}
+#   docker compose --profile monitoring up -d  # plus Flower on ${FLOWER_PORT:-5555} and
+#                                              # Prometheus on ${PROMETHEUS_PORT:-9090}
 # Settings come from the environment or a .env file beside this one (see .env.example).
 
 x-slam-env: &slam-env
@@ -10,12 +11,16 @@ x-slam-env: &slam-env
   SLAM_STORAGE_ROOT: /data
   SLAM_API_KEYS: ${SLAM_API_KEYS:-demo-key}
   SLAM_CHUNK_SCANS: ${SLAM_CHUNK_SCANS:-2000}
-  # How soon work of a killed worker is taken up again: the broker redelivers an unacked
-  # chunk after the visibility timeout; the sweeper re-sends a job idle for STALL_AFTER.
+  # How soon work of a killed worker is taken up again: the sweeper re-sends the step of
+  # a job whose lock expired with its holder (LOCK_TTL + SWEEP_INTERVAL, ~20 s); the broker
+  # redelivers an unacked chunk after the visibility timeout; a job idle for STALL_AFTER
+  # is re-sent.
   SLAM_VISIBILITY_TIMEOUT_S: ${SLAM_VISIBILITY_TIMEOUT_S:-600}
   SLAM_STALL_AFTER_S: ${SLAM_STALL_AFTER_S:-900}
-  SLAM_SWEEP_INTERVAL_S: ${SLAM_SWEEP_INTERVAL_S:-30}
-  SLAM_LOCK_TTL_S: ${SLAM_LOCK_TTL_S:-30}
+  SLAM_SWEEP_INTERVAL_S: ${SLAM_SWEEP_INTERVAL_S:-5}
+  SLAM_LOCK_TTL_S: ${SLAM_LOCK_TTL_S:-15}
+  # Hosts a job's webhook_url may name (comma separated); empty: webhooks refused.
+  SLAM_WEBHOOK_ALLOWED_HOSTS: ${SLAM_WEBHOOK_ALLOWED_HOSTS:-}
 
 services:
   redis:
@@ -89,6 +94,23 @@ services:
       redis:
         condition: service_healthy
 
+  prometheus:
+    build:
+      context: docker
+      dockerfile: prometheus.Dockerfile
+      args:
+        BASE_IMAGE: ${PYTHON_IMAGE:-python:3.11-slim-bookworm}
+    image: ${PROMETHEUS_IMAGE:-slam-service-prometheus:latest}
+    profiles: ["monitoring"]
+    ports:
+      - "${SLAM_BIND:-127.0.0.1}:${PROMETHEUS_PORT:-9090}:9090"
+    volumes:
+      - prometheus-data:/prometheus
+    depends_on:
+      api:
+        condition: service_healthy
+
 volumes:
   redis-data:
   storage:
+  prometheus-data:

@@ -6,15 +6,20 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 import redis
-from fastapi import FastAPI, Request, status
+from fastapi import FastAPI, status
 from fastapi.responses import JSONResponse
+from fastapi_offline import FastAPIOffline
 from starlette.types import ASGIApp, Receive, Scope, Send
 
-from service.jobs_store import redis_client
+from service.errors import install_error_handlers
+from service.jobs_store import api_redis_client
+from service.logs import RequestIdMiddleware, configure_logging
+from service.metrics import instrument
 from service.queue import TaskQueue
-from service.routes import datasets, health, jobs
+from service.routes import dataset_files, datasets, health, job_events, jobs, ui
 from service.settings import Settings, get_settings
-from service.storage import Storage, StorageError
+from service.storage import Storage
+from slam_core import __version__
 
 
 class HeaderLimitMiddleware:
@@ -52,7 +57,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         storage.ensure_layout()
         storage.sweep("tmp", max_age_s=24 * 3600)
         storage.sweep("uploads", max_age_s=settings.upload_ttl_s)
-        app.state.redis = redis_client(settings.redis_url, retries=8)
+        app.state.redis = api_redis_client(settings.redis_url)
         # Readiness answers at once: no retries, short timeouts.
         app.state.redis_probe = redis.Redis.from_url(
             settings.redis_url, socket_timeout=1, socket_connect_timeout=1
@@ -65,9 +70,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             app.state.redis.close()
             app.state.redis_probe.close()
 
-    app = FastAPI(
+    configure_logging("api")
+    # Swagger UI and ReDoc from files in the fastapi-offline package: /docs works offline.
+    app = FastAPIOffline(
         title="SLAM batch service",
-        version="1.0.0",
+        version=__version__,
         description=(
             "Upload a driving log, run particle-filter SLAM on it in the background, "
             "download the map, trajectories and video. Authenticate with "
@@ -77,20 +84,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.dependency_overrides[get_settings] = lambda: settings
     app.add_middleware(HeaderLimitMiddleware, max_bytes=settings.max_header_bytes)
-
-    @app.exception_handler(StorageError)
-    async def _storage_error(request: Request, exc: StorageError) -> JSONResponse:
-        return JSONResponse({"detail": str(exc)}, status_code=status.HTTP_400_BAD_REQUEST)
-
-    @app.exception_handler(redis.ConnectionError)
-    async def _redis_down(request: Request, exc: redis.ConnectionError) -> JSONResponse:
-        return JSONResponse(
-            {"detail": "job database unreachable, retry shortly"},
-            status_code=status.HTTP_503_SERVICE_UNAVAILABLE,
-            headers={"Retry-After": "5"},
-        )
+    instrument(app, settings.redis_url, settings.queue_name)
+    install_error_handlers(app, settings)
+    # outermost: every answer carries X-Request-ID, the 500s of the catch-all included
+    app.add_middleware(RequestIdMiddleware)
 
     app.include_router(health.router)
     app.include_router(datasets.router)
     app.include_router(jobs.router)
+    # The web page (/ui) and the endpoints only it needs so far.
+    app.include_router(job_events.router)
+    app.include_router(dataset_files.router)
+    app.include_router(ui.router)
     return app

@@ -12,6 +12,9 @@ from celery import Celery
 from service.settings import Settings
 from service.stage_table import STAGE_TASKS
 
+# The webhook task is not a stage: it is sent by name from the runner when a job ends.
+WEBHOOK = "slam.webhook"
+
 
 def celery_config(settings: Settings) -> dict[str, Any]:
     """Broker settings shared by the API's producer and the worker app."""
@@ -56,6 +59,9 @@ class TaskQueue:
         self.app.send_task(
             STAGE_TASKS[stage], args=[job_id, step], queue=self.queue, countdown=countdown
         )
+
+    def send_webhook(self, job_id: str, attempt: int = 1, countdown: float | None = None) -> None:
+        self.app.send_task(WEBHOOK, args=[job_id, attempt], queue=self.queue, countdown=countdown)
 
     def close(self) -> None:
         self.app.close()

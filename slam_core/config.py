@@ -28,6 +28,17 @@ class RunParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
 
+    # --- profile: the settings chosen from the data (slam_core.profiles) -----------------
+    profile: Literal["auto", "car", "indoor"] = Field(
+        "auto",
+        description=(
+            "Settings for the kind of log: 'car' (these defaults) or 'indoor' (a laser log "
+            "at walking speed: 5 cm cells, every scan, wide yaw search, likelihood field, "
+            "loop closure); 'auto' picks from the log's speed and beam geometry. Options "
+            "given explicitly always win over the profile."
+        ),
+    )
+
     # --- filter size, input selection, reproducibility ---------------------------------
     particles: int = Field(100, ge=1, le=100_000, description="Number of particles (paper: 50).")
     scan_stride: int = Field(1, ge=1, le=10_000, description="Use every n-th lidar scan.")
@@ -186,6 +197,11 @@ class RunParams(BaseModel):
     frame_max_side: int = Field(1024, ge=64, le=8192, description="Largest frame side (pixels).")
     video: bool = Field(True, description="Make slam.mp4 (H.264) and preview.webp from frames.")
     video_fps: float = Field(20.0, gt=0.0, le=120.0, description="Frames per second of the video.")
+    rerun: bool = Field(
+        False,
+        description="Also write run.rrd, a Rerun recording (map, paths, scans, images); "
+        "needs the optional extra slam-service[rerun].",
+    )
     texture: TextureParams = Field(
         default_factory=TextureParams, description="Texture map from the stereo images."
     )

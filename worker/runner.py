@@ -39,6 +39,7 @@ from typing import Any, TypeVar
 
 import redis
 
+from service.eta import eta_all_stages, stage_accounts
 from service.jobs_store import (
     TERMINAL_STATES,
     JobState,
@@ -46,7 +47,9 @@ from service.jobs_store import (
     now_iso,
     overall_progress,
 )
+from service.metrics import record_step
 from service.stage_table import BY_NAME, STAGES
+from service.webhooks import job_finished
 from worker import stages as stage_functions
 from worker.context import StepResult, WorkerContext, context_from_settings
 
@@ -108,7 +111,7 @@ def part_lock_id(job_id: str, step: int) -> str:
     return f"{job_id}:part:{step}"
 
 
-def _in_fan_out(job: dict[str, Any]) -> bool:
+def in_fan_out(job: dict[str, Any]) -> bool:
     """The job is in a fanned-out stage whose parts are not all committed."""
     stage = BY_NAME.get(job["stage"] or "")
     return (
@@ -121,7 +124,7 @@ def _in_fan_out(job: dict[str, Any]) -> bool:
 
 def _is_part(job: dict[str, Any], step: int) -> bool:
     s0 = int(job["stage_step0"])
-    return _in_fan_out(job) and s0 <= step < s0 + int(job["parts_total"])
+    return in_fan_out(job) and s0 <= step < s0 + int(job["parts_total"])
 
 
 def advance_job(
@@ -130,10 +133,14 @@ def advance_job(
     """Run step ``step`` of ``job_id`` if it is due; returns what happened (for logs)."""
     job = ctx.jobs.get(job_id)
     if job is not None and _is_part(job, step):
-        return _advance_part(ctx, job_id, step)
-    outcome = _advance_chained(ctx, job_id, step, expected_stage)
-    # The record moved into a fan-out between the look above and the lock.
-    return _advance_part(ctx, job_id, step) if outcome == "part" else outcome
+        outcome = _advance_part(ctx, job_id, step)
+    else:
+        outcome = _advance_chained(ctx, job_id, step, expected_stage)
+        if outcome == "part":  # the record moved into a fan-out after the look above
+            outcome = _advance_part(ctx, job_id, step)
+    if outcome in ("succeeded", "failed", "canceled"):
+        job_finished(ctx.jobs, ctx.queue, job_id, outcome)  # metrics and the webhook
+    return outcome
 
 
 def _advance_chained(ctx: WorkerContext, job_id: str, step: int, expected_stage: str | None) -> str:
@@ -165,7 +172,7 @@ def _successors(ctx: WorkerContext, job: dict[str, Any]) -> tuple[list[tuple[str
     """The steps that are due now and the highest step number of the whole due set (what
     ``enqueued_step`` reaches once they were all sent)."""
     stage, done = job["stage"] or job["stages"][0], int(job["steps_done"])
-    if not _in_fan_out(job):
+    if not in_fan_out(job):
         return [(stage, done)], done
     parts = int(job["parts_total"])
     finished = ctx.jobs.parts_done(job["id"])
@@ -241,7 +248,7 @@ def _advance_locked(
         return _duplicate(ctx, job)
     if _is_part(job, step):
         return "part", []
-    if step > done or _in_fan_out(job):
+    if step > done or in_fan_out(job):
         log.warning("job %s: step %s arrived before step %s; dropped", job_id, step, done)
         return "ahead", []
     if job["cancel_requested"]:
@@ -272,6 +279,11 @@ def _advance_locked(
     compute_s = float(job["compute_s"]) + elapsed
     fields.update(steps_done=step + 1, compute_s=compute_s)
     fields["timings_s"] = _add_timings(job, result.timings)
+    fields.update(
+        stage_accounts(job, stage, elapsed, 1.0 if result.stage_done else result.stage_fraction)
+    )
+    scans = int(fields.get("scans_done", job["scans_done"]) or 0) - int(job["scans_done"] or 0)
+    record_step(jobs.r, stage, elapsed, scans)
     if result.stage_done:
         fields.update(stage_step0=step + 1, parts_total=parts, parts_done=0)
         if parts:
@@ -292,7 +304,7 @@ def _advance_locked(
     fraction = 0.0 if next_stage != stage else result.stage_fraction
     fields["stage"] = next_stage
     fields["progress"] = overall_progress(stages, next_stage, fraction)
-    fields["eta_s"] = _eta(job, fields, compute_s)
+    fields["eta_s"] = eta_all_stages({**job, **fields})
     jobs.update(job_id, **fields)
     _log_step(ctx, job_id, step, stage, elapsed)
 
@@ -393,7 +405,7 @@ def _join(ctx: WorkerContext, job_id: str) -> str | None:
     """Commit a fanned-out stage once all its parts are marked; None if not (yet) ours."""
     jobs = ctx.jobs
     job = jobs.get(job_id)
-    if job is None or not _in_fan_out(job):
+    if job is None or not in_fan_out(job):
         return None
     if len(jobs.parts_done(job_id)) < int(job["parts_total"]):
         return None
@@ -403,7 +415,7 @@ def _join(ctx: WorkerContext, job_id: str) -> str | None:
     successors: list[tuple[str, int]] = []
     try:
         job = jobs.get(job_id)
-        if job is None or not _in_fan_out(job) or JobState(job["state"]) in TERMINAL_STATES:
+        if job is None or not in_fan_out(job) or JobState(job["state"]) in TERMINAL_STATES:
             return None
         stages: list[str] = job["stages"]
         stage = job["stage"]
@@ -416,11 +428,13 @@ def _join(ctx: WorkerContext, job_id: str) -> str | None:
             "stage": next_stage or stage,
             "parts_done": int(job["parts_total"]),
             "timings_s": _add_timings(job, {f"{stage}_wall": wall}),
+            **stage_accounts(job, stage, wall, 1.0),
         }
         if next_stage == "":
             fields.update(state=JobState.succeeded.value, progress=100.0, finished_at=now_iso())
         else:
             fields["progress"] = overall_progress(stages, next_stage, 0.0)
+            fields["eta_s"] = eta_all_stages({**job, **fields})
             successors = [(next_stage, s1)]
         jobs.update(job_id, **fields)
         if next_stage == "":
@@ -429,16 +443,6 @@ def _join(ctx: WorkerContext, job_id: str) -> str | None:
         jobs.release_lock(job_id, token)
     _send(ctx, job_id, successors)
     return "joined"
-
-
-def _eta(job: dict[str, Any], fields: dict[str, Any], compute_s: float) -> float | None:
-    done = fields.get("scans_done", job.get("scans_done")) or 0
-    total = fields.get("scans_total", job.get("scans_total"))
-    if not total or not done:
-        return None
-    per_scan = compute_s / done
-    # The render stage takes about as long as a chunk; count one more.
-    return round(per_scan * (total - done) + per_scan * min(total, job["chunk_scans"]), 1)
 
 
 def _log_entry(step: int, stage: str, elapsed: float) -> dict[str, Any]:

@@ -39,6 +39,7 @@ from slam_core.grid import TiledGrid
 from slam_core.io.dataset import Dataset, open_dataset
 from slam_core.pipeline import prepare_inputs
 from slam_core.products import finish_run, new_texture_builder, run_with_frames
+from slam_core.profiles import resolve as resolve_profile
 from slam_core.texture import RoadView
 from slam_core.texture_stage import TextureBuilder
 from slam_core.trajectory import Trajectory
@@ -76,8 +77,7 @@ def _inputs(ctx: WorkerContext, dataset_id: str, params: RunParams) -> tuple[Dat
 
 
 def _engine(ctx: WorkerContext, job: dict[str, Any]) -> tuple[Dataset, RunParams, SlamEngine]:
-    params = RunParams.model_validate(job["params"])
-    dataset, inputs = _inputs(ctx, job["dataset_id"], params)
+    dataset, params, inputs = _job_inputs(ctx, job)
     checkpoint = ctx.storage.latest_checkpoint(job["id"])
     if checkpoint is None:
         return dataset, params, SlamEngine(inputs, params)
@@ -125,7 +125,9 @@ def slam_chunk(ctx: WorkerContext, job: dict[str, Any]) -> StepResult:
         _write_preview(ctx, job["id"], engine)
     if engine.done and not _final_path(ctx, job).is_file():
         began = time.perf_counter()
-        _save_final(ctx, job, final_result(engine, params))
+        result = final_result(engine, params)
+        result[2]["profile"] = _profile_report(job, engine.inputs)
+        _save_final(ctx, job, result)
         timings["backend"] = time.perf_counter() - began
     return StepResult(
         stage_done=engine.done,
@@ -193,9 +195,20 @@ def manifest_of(folder: Path) -> list[dict[str, Any]]:
 
 
 def _job_inputs(ctx: WorkerContext, job: dict[str, Any]) -> tuple[Dataset, RunParams, SlamInputs]:
-    params = RunParams.model_validate(job["params"])
-    dataset, inputs = _inputs(ctx, job["dataset_id"], params)
+    """The dataset, the effective parameters and the engine's inputs of a job. The record
+    holds the parameters after the profile; one without (a dataset older than profiles)
+    gets it chosen from the data here, the same every step."""
+    given = RunParams.model_validate(job["params"])
+    dataset, inputs = _inputs(ctx, job["dataset_id"], given)
+    params, _ = resolve_profile(given, inputs)
     return dataset, params, inputs
+
+
+def _profile_report(job: dict[str, Any], inputs: SlamInputs) -> dict[str, Any]:
+    """The profile choice for summary.json: the one made at submit, else from the data."""
+    if job.get("profile"):
+        return dict(job["profile"])
+    return resolve_profile(RunParams.model_validate(job["params"]), inputs)[1].to_json()
 
 
 def _plan_path(ctx: WorkerContext, job: dict[str, Any]) -> Path:

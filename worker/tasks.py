@@ -1,14 +1,17 @@
-"""Thin, explicitly named tasks, one per row of the stage table: they take a job id and a
-step number and call the runner."""
+"""Thin, explicitly named tasks, one per row of the stage table (plus the webhook): they take
+a job id and a step number and call the runner."""
 
 from __future__ import annotations
 
 import logging
 
 import redis
+import structlog
 from celery import Task
 
+from service.queue import WEBHOOK
 from service.stage_table import STAGES, Stage
+from service.webhooks import send_webhook
 from worker.app import celery_app
 from worker.context import context_from_settings
 from worker.runner import LockBusy, LockLost, advance_job
@@ -18,6 +21,8 @@ log = logging.getLogger(__name__)
 
 def _advance(task: Task, job_id: str, step: int, stage: str) -> str:
     ctx = context_from_settings(task.app)
+    structlog.contextvars.clear_contextvars()
+    structlog.contextvars.bind_contextvars(job_id=job_id, step=step, stage=stage)
     try:
         return advance_job(ctx, job_id, step, expected_stage=stage)
     except LockBusy:
@@ -43,3 +48,13 @@ def _register(stage: Stage) -> Task:
 
 
 TASKS: dict[str, Task] = {stage.name: _register(stage) for stage in STAGES}
+
+
+@celery_app.task(name=WEBHOOK, bind=True, max_retries=None)
+def webhook(self: Task, job_id: str, attempt: int = 1) -> str:
+    """Call a finished job's webhook once; a failure schedules the next attempt."""
+    ctx = context_from_settings(self.app)
+    structlog.contextvars.bind_contextvars(job_id=job_id, task="webhook", attempt=attempt)
+    outcome = send_webhook(ctx.jobs, ctx.queue, ctx.settings, job_id, attempt)
+    log.info("job %s: webhook attempt %s: %s", job_id, attempt, outcome)
+    return outcome

@@ -79,10 +79,21 @@ def storage_snapshot(storage_root: Path, service_env: dict[str, str]) -> Iterato
 
 # --- health, docs, access -------------------------------------------------------------------
 def test_health_ready_and_docs(api_url: str) -> None:
-    assert httpx.get(f"{api_url}/healthz").json()["status"] == "ok"
+    from slam_core import __version__
+
+    assert httpx.get(f"{api_url}/healthz").json() == {
+        "status": "ok",
+        "version": __version__,
+        "checks": {},
+    }
     ready = httpx.get(f"{api_url}/readyz").json()
-    assert ready == {"status": "ready", "checks": {"redis": "ok", "storage": "ok"}}
+    assert ready == {
+        "status": "ready",
+        "version": __version__,
+        "checks": {"redis": "ok", "storage": "ok"},
+    }
     schema = httpx.get(f"{api_url}/openapi.json").json()
+    assert schema["info"]["version"] == __version__
     assert "/v1/jobs/{job_id}/artifacts/{name}" in schema["paths"]
     assert httpx.get(f"{api_url}/docs").status_code == 200
 
@@ -142,6 +153,19 @@ def test_a_carmen_log_is_a_dataset(api_url: str, storage_snapshot: None) -> None
     body = response.json()
     assert body["format"] == "carmen"
     assert (body["facts"]["scans"], body["facts"]["beams"]) == (440, 180)
+    assert body["facts"]["profile"]["name"] == "indoor"  # chosen from the log at ingest
+    # a job with no parameters runs the indoor profile; an option given wins over it
+    for given, resolution in (({}, 0.05), ({"resolution": 0.1}, 0.1)):
+        job = httpx.post(
+            f"{api_url}/v1/jobs", json={"dataset_id": body["id"], "params": given}, headers=_auth()
+        )
+        assert job.status_code == 201, job.text
+        params = job.json()["params"]
+        assert params["profile"] == "indoor" and params["resolution"] == resolution
+        assert params["correlation"] == "field" and params["update_distance"] == 0.0
+        url = f"{api_url}/v1/jobs/{job.json()['id']}"
+        httpx.post(f"{url}/cancel", headers=_auth())
+        httpx.delete(url, headers=_auth())
     assert httpx.delete(f"{api_url}/v1/datasets/{body['id']}", headers=_auth()).status_code == 204
 
 
@@ -240,7 +264,7 @@ def test_upload_over_the_size_cap_is_413(api_url: str, storage_snapshot: None) -
     response = httpx.post(
         f"{api_url}/v1/datasets/uploads", json={"name": "big", "size": 200 << 20}, headers=_auth()
     )
-    _assert_refused(response, 413, "exceeds the limit")
+    _assert_refused(response, 422, "size", "exceeds the limit")
 
     def body() -> Iterator[bytes]:
         block = b"\0" * (1 << 20)
@@ -406,10 +430,10 @@ def test_bad_parameters_are_422_with_field_and_reason(
         headers=_auth(),
     )
     assert response.status_code == 422, response.text
-    errors = response.json()["detail"]
-    text = json.dumps(errors)
-    assert field in text
-    assert all(e["msg"] for e in errors)
+    body = response.json()
+    assert isinstance(body["detail"], str) and field in body["detail"]
+    assert all(e["msg"] for e in body["errors"])
+    assert any(field in e["loc"] + e["msg"] for e in body["errors"])
 
 
 def test_unknown_top_level_field_and_bad_chunk_size_are_422(

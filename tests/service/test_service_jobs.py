@@ -184,7 +184,7 @@ def test_submit_wait_download_with_the_cli(
     assert downloaded.returncode == 0, downloaded.stderr
     assert sorted(p.name for p in again.iterdir()) == sorted(p.name for p in out.iterdir())
     bad_key = _slam("status", job_id, "--server", api_url, "--key", "nope", env=env)
-    assert bad_key.returncode == 2 and "401" in bad_key.stderr
+    assert bad_key.returncode == 3 and "401" in bad_key.stderr  # the server refused the key
 
 
 def test_worker_killed_mid_job_resumes_to_identical_artefacts(
@@ -363,7 +363,7 @@ def test_bad_input_does_not_disturb_a_running_job(
         httpx.get(f"{api_url}/v1/jobs/{job_id}/artifacts/..%5C..%5Cx", headers=auth),
         httpx.get(f"{api_url}/v1/jobs/{job_id}", headers={**auth, "X-Big": "a" * 50_000}),
     ]
-    assert [r.status_code for r in bad] == [422, 422, 404, 404, 409, 400, 431]
+    assert [r.status_code for r in bad] == [422, 422, 404, 404, 409, 422, 431]
     job = _wait_for(alice, job_id, lambda j: j["state"] == "succeeded", timeout=180)
     assert job["error"] is None
     _assert_matches_reference(alice, job_id, tmp_path, reference)

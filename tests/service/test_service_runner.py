@@ -266,7 +266,11 @@ def test_texture_parts_fan_out_and_merge_to_the_bytes_of_run_slam(
         "slam.mp4",
         "frames.zip",
     } <= names
-    for name in ("texture.npy", "texture.png", "occupancy.npy", "trajectory.tum", "slam.mp4"):
+    for name in (
+        "texture.npy", "texture.png", "occupancy.npy", "trajectory.tum", "slam.mp4",
+        "occupancy.png", "occupancy_texture.png", "map.pgm", "map.yaml", "trajectory.kitti",
+        "points.ply",
+    ):  # fmt: skip
         assert sha256_file(ctx.storage.artifact_path(job["id"], name)) == sha256_file(
             reference / name
         ), name

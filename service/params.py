@@ -1,0 +1,63 @@
+"""The parameters a job runs with, and the expected work of its stages.
+
+``effective_params`` is the one place that turns a request's ``params`` into what the job
+record keeps and the worker runs: every field, after the defaults (a profile chosen from
+the dataset's facts would be applied here too).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from slam_core.config import RunParams
+from slam_core.profiles import apply_profile
+
+# Expected seconds per unit of work, from bench/bench_eta.py (90 s stereo drive: 9000
+# scans, 90 pairs, 19 frames; four runs on 2026-12-15 at load average 20-27 on 2 cores,
+# bench/RESULTS.md): seconds per pair over seconds per scan 538, 180, 512, 249 (idle, from
+# bench_products.py: 462), render over texture 0.26, 0.13, 0.16, 0.10. The ETA scales them
+# by the speed the job shows, so only their ratios matter; these are the medians. Render
+# grows with the texture (its files, the overlay, the points) and the frames (the video).
+SECONDS_PER_SCAN_PER_100_PARTICLES = 5.6e-3
+SECONDS_PER_PAIR = 2.1
+SECONDS_RENDER_BASE = 3.0
+SECONDS_RENDER_PER_FRAME = 0.5
+SECONDS_RENDER_PER_PAIR = 0.2
+
+
+def effective_params(params: RunParams, facts: dict[str, Any]) -> dict[str, Any]:
+    """Every field of the run parameters after the profile and the defaults, as JSON.
+
+    The profile is the request's, or for 'auto' the one chosen from the dataset at ingest
+    (``facts['profile']``); options the request set win over it. A dataset stored before
+    profiles existed has no choice in its facts: its record keeps only the fields given,
+    and the worker chooses from the data.
+    """
+    name = params.profile
+    if name == "auto":
+        name = (facts.get("profile") or {}).get("name", "auto")
+    if name == "auto":
+        return params.model_dump(mode="json", exclude_unset=True)
+    effective, _ = apply_profile(params, name)
+    return effective.model_dump(mode="json")
+
+
+def stage_weights(params: RunParams, facts: dict[str, Any]) -> dict[str, float]:
+    """Expected seconds of each stage from the dataset's facts (scans, stereo pairs)."""
+    scans = int(facts.get("scans", 0)) // params.scan_stride
+    if params.max_scans is not None:
+        scans = min(scans, params.max_scans)
+    pairs = int(facts.get("images", 0)) if params.texture.enabled else 0
+    pairs = -(-pairs // params.texture.image_stride)
+    frames = scans // params.frame_every + 1 if params.frame_every > 0 else 0
+    slam = scans * SECONDS_PER_SCAN_PER_100_PARTICLES * max(params.particles, 10) / 100.0
+    return {
+        "slam": round(slam, 3),
+        "texture": round(pairs * SECONDS_PER_PAIR, 3),
+        "render": round(
+            SECONDS_RENDER_BASE
+            + frames * SECONDS_RENDER_PER_FRAME
+            + pairs * SECONDS_RENDER_PER_PAIR,
+            3,
+        ),
+    }
