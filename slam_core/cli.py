@@ -200,8 +200,6 @@ def _drift_defaults() -> dict[str, float]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from slam_core.synth.options import add_drive_arguments
-
     parser = argparse.ArgumentParser(prog="slam", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -216,7 +214,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="render stereo image pairs (about 1 per second) and the true ground colour "
         "(default: on; --no-stereo for lidar, encoders and gyro only)",
     )
-    add_drive_arguments(p)
+    try:
+        from slam_core.synth.options import add_drive_arguments
+
+        add_drive_arguments(p)  # --world, --lidar-hz, speeds, wheel and gyro errors
+    except ImportError:  # generator not installed in this build
+        pass
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_synth)
 
