@@ -364,7 +364,6 @@ traceback); 130 interrupted."""
 
 def build_parser() -> argparse.ArgumentParser:
     from slam_core import __version__
-    from slam_core.synth.options import add_drive_arguments
 
     parser = argparse.ArgumentParser(
         prog="slam",
@@ -386,7 +385,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="render stereo image pairs (about 1 per second) and the true ground colour "
         "(default: on; --no-stereo for lidar, encoders and gyro only)",
     )
-    add_drive_arguments(p)
+    try:
+        from slam_core.synth.options import add_drive_arguments
+
+        add_drive_arguments(p)  # --world, --lidar-hz, speeds, wheel and gyro errors
+    except ImportError:  # generator not installed in this build
+        pass
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_synth)
 
