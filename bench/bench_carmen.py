@@ -10,7 +10,9 @@ trajectory and of the drifting odometry are printed for each log and seed.
 
     .venv/bin/python bench/bench_carmen.py [--seeds 0 1 2] [--maps-out docs/img]
 
-Targets: SLAM RMSE < 0.3 m on both logs and < 10 % of dead reckoning's.
+Targets (issue 11): SLAM RMSE <= 0.1 m on both logs (GMapping's published relation error
+on them is 0.06-0.07 m) and < 10 % of dead reckoning's. The back end's own figures
+(keyframes, loops found and rejected by each test, seconds) are printed per run.
 """
 
 from __future__ import annotations
@@ -92,6 +94,7 @@ def run_log(name: str, seed: int, params: dict[str, Any]) -> dict[str, Any]:
         "dead_reckoning_rmse": dead["rmse"],  # type: ignore[index]
         "ratio": slam["rmse"] / dead["rmse"],  # type: ignore[index]
         "loops": f"{loops.get('loops_active', '-')}/{loops.get('loops', '-')}",
+        "loop_closure": loops,
         "trajectory": trajectory,
         "grid": grid,
     }
@@ -124,6 +127,7 @@ def main() -> None:
                 f"{r['dead_reckoning_rmse']:8.3f} {r['ratio']:7.3f} {r['loops']:>8}",
                 flush=True,
             )
+            print(f"  back end: {json.dumps(r['loop_closure'])}", flush=True)
             if args.maps_out is not None and seed == args.seeds[0]:
                 from slam_core.artifacts import map_image
                 from slam_core.frames import write_png
@@ -137,10 +141,10 @@ def main() -> None:
         sel = [r for r in rows if r["log"] == name]
         worst = max(r["slam_rmse"] for r in sel)
         ratio = max(r["ratio"] for r in sel)
-        ok = worst < 0.3 and ratio < 0.1
+        ok = worst <= 0.1 and ratio < 0.1
         print(
             f"{name}: worst SLAM RMSE {worst:.3f} m, worst ratio {ratio:.3f} "
-            f"-> {'meets' if ok else 'MISSES'} the target (< 0.3 m and < 10 % of DR)"
+            f"-> {'meets' if ok else 'MISSES'} the target (<= 0.1 m and < 10 % of DR)"
         )
 
 

@@ -1,8 +1,14 @@
 """The run's final result: the filter's, or corrected by the pose-graph back end.
 
-``slam run`` and the worker's texture and render stages both take the trajectory and map
-from here, so a run with ``loop_closure`` gives the same artefacts either way. The back end
-is a pure function of the engine's final state, so it needs no checkpoint of its own.
+``slam run`` and the worker take the trajectory and map from here, so a run with
+``loop_closure`` gives the same artefacts either way. The back end is a pure function of
+the engine's final state (its poses, the processed scans and the odometry), so it needs
+no checkpoint of its own and a chunked run gives the same bytes as an uninterrupted one.
+
+With ``loop_closure``: keyframes of the filter's trajectory (``slam_core.posegraph_loops``,
+thinned when a drive has more than ``BackendParams.max_nodes``), loop closure over them,
+every pose carried with the correction of its keyframes, and the map rebuilt from the
+corrected poses at the engine's own update spacing.
 """
 
 from __future__ import annotations
@@ -14,16 +20,27 @@ import numpy as np
 
 from slam_core.config import RunParams
 from slam_core.engine import SlamEngine
-from slam_core.errors import ParameterError
 from slam_core.grid import TiledGrid
-from slam_core.posegraph import (
+from slam_core.posegraph_loops import (
     BackendParams,
-    build_grid,
+    carry,
     keyframes,
-    optimise_trajectory,
-    scan_points,
+    optimise_keyframes,
+    thinned_keyframes,
 )
+from slam_core.posegraph_match import MapModel, build_grid, scan_points
 from slam_core.trajectory import Trajectory
+
+
+def backend_params(params: RunParams) -> BackendParams:
+    """The back end's settings for a run: lengths scaled to its cell size, the run's
+    log-odds for the submaps, ``loop_closure_keyframe`` when set."""
+    overrides: dict[str, object] = {
+        "map_model": MapModel(params.log_odds_hit, params.log_odds_free, params.log_odds_clamp)
+    }
+    if params.loop_closure_keyframe > 0:
+        overrides["keyframe_distance"] = params.loop_closure_keyframe
+    return BackendParams.for_resolution(params.resolution, **overrides)
 
 
 def final_result(
@@ -31,54 +48,53 @@ def final_result(
 ) -> tuple[Trajectory, TiledGrid, dict[str, Any]]:
     """(trajectory, grid, stats) of a finished engine; with ``params.loop_closure`` the
     trajectory is the back end's and the grid is rebuilt from it (``stats['loop_closure']``
-    says what the back end did)."""
+    says what the back end did, and whether it thinned the keyframes)."""
     trajectory, grid, stats = engine.result()
     if not params.loop_closure or len(trajectory) < 2:
         return trajectory, grid, stats
     began = time.perf_counter()
+    bp = backend_params(params)
     poses = trajectory.poses
-    d = params.loop_closure_keyframe
-    n_nodes = len(keyframes(poses, d, np.inf)) if d > 0 else len(poses)
-    if n_nodes > params.loop_closure_max_nodes:
-        raise ParameterError(
-            f"loop_closure: {n_nodes} back-end nodes exceed loop_closure_max_nodes "
-            f"({params.loop_closure_max_nodes}); raise loop_closure_keyframe (now {d} m)"
-        )
+    key, distance = thinned_keyframes(poses, trajectory.t_ns, bp)
     translation = np.asarray(engine.inputs.lidar_extrinsic.translation, dtype=np.float64)
-    points = scan_points(
-        engine.processed_ranges(),
-        engine.inputs.beam_directions(),
-        translation,
-        params.min_range,
-        params.max_range,
-        -np.inf if params.z_min is None else params.z_min,
-        np.inf if params.z_max is None else params.z_max,
-    )
-    bp = BackendParams(
-        log_odds_hit=params.log_odds_hit,
-        log_odds_free=params.log_odds_free,
-        log_odds_clamp=params.log_odds_clamp,
-    )
-    result = optimise_trajectory(
-        poses,
-        points,
-        translation[:2],
-        bp,
-        keyframe_distance=d,
-        odometry=engine.odometry_at_scans().poses,
-    )
-    corrected = Trajectory(trajectory.t_ns.copy(), result.poses)
+    directions = engine.inputs.beam_directions()
+    ranges = engine.processed_ranges()
+    z_min = -np.inf if params.z_min is None else params.z_min
+    z_max = np.inf if params.z_max is None else params.z_max
+
+    def points_of(index: np.ndarray) -> list[np.ndarray]:
+        return scan_points(
+            ranges[index], directions, translation, params.min_range, params.max_range, z_min, z_max
+        )
+
+    odometry = engine.odometry_at_scans().poses[key]
+    result = optimise_keyframes(poses[key], points_of(key), translation[:2], bp, odometry)
+    solved = time.perf_counter()
+    corrected = carry(poses, key, result.poses)
+    # the map at the engine's update spacing, along the corrected path
+    mapped = keyframes(corrected, params.update_distance, params.update_yaw or np.inf)
     grid = build_grid(
-        result.poses, points, translation[:2], params.resolution, None, bp, params.tile_size
+        corrected[mapped],
+        points_of(mapped),
+        translation[:2],
+        params.resolution,
+        None,
+        bp.map_model,
+        params.tile_size,
     )
     stats = {
         **stats,
         "loop_closure": {
-            "nodes": n_nodes,
-            "loops": result.n_loops,
-            "loops_active": result.n_loops_active,
-            "rounds": list(result.rounds),
+            "nodes": int(key.shape[0]),
+            "keyframe_distance": round(distance, 6),
+            "thinned": bool(distance > bp.keyframe_distance),
+            "max_nodes": bp.max_nodes,
+            "loops": len(result.loops),
+            "loops_active": result.n_active,
+            **result.stats.as_dict(),
+            "map_scans": int(mapped.shape[0]),
             "seconds": round(time.perf_counter() - began, 3),
+            "seconds_graph": round(solved - began, 3),
         },
     }
-    return corrected, grid, stats
+    return Trajectory(trajectory.t_ns.copy(), corrected), grid, stats

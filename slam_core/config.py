@@ -160,23 +160,18 @@ class RunParams(BaseModel):
         False,
         description=(
             "After the filter, correct the trajectory with the pose-graph back end "
-            "(slam_core.posegraph: loop closures by scan matching, robust SE(2) "
-            "optimisation) and rebuild the map from it. Tuned for indoor laser logs "
-            "(CARMEN, 0.05 m cells); at most loop_closure_max_nodes nodes, so not for a "
-            "long car drive."
+            "(slam_core.posegraph_loops: keyframes, loop candidates from the pose "
+            "uncertainty, correlative matching against submaps, verification by score, "
+            "ambiguity, a Mahalanobis gate and pairwise consistency, a robust SE(2) graph "
+            "solved by GTSAM) and rebuild the map from it. Any length of drive: above "
+            "20000 keyframes they are thinned (summary.json: filter.loop_closure)."
         ),
     )
     loop_closure_keyframe: float = Field(
         0.0,
         ge=0.0,
-        description="Back-end node every this many metres of motion (0: every scan).",
-    )
-    loop_closure_max_nodes: int = Field(
-        1500,
-        ge=2,
-        le=2000,
-        description="Refuse the back end above this many nodes (its normal equations are "
-        "dense: 1500 nodes take about 0.7 GB).",
+        description="Back-end keyframe every this many metres of motion (0: 5 cells, "
+        "i.e. 1 m at 0.2 m cells; also every 10 deg of turn and 5 s of motion).",
     )
 
     # --- products: frames, video, texture -------------------------------------------
@@ -208,23 +203,6 @@ class RunParams(BaseModel):
         """How many of a dataset's ``scans`` a run processes (``scan_stride``, ``max_scans``)."""
         n = -(-scans // self.scan_stride)
         return n if self.max_scans is None else min(n, self.max_scans)
-
-    def loop_closure_refusal(self, scans: int) -> str | None:
-        """Why ``loop_closure`` cannot run on a dataset of ``scans`` scans, or None.
-
-        Known before the run only without keyframes (every processed scan is a node); the
-        engine and ``POST /v1/jobs`` refuse up front with this message.
-        """
-        n = self.processed_scans(scans)
-        if not self.loop_closure or self.loop_closure_keyframe > 0:
-            return None
-        if n <= self.loop_closure_max_nodes:
-            return None
-        return (
-            f"loop_closure: {n} scans would be {n} back-end nodes, more than "
-            f"loop_closure_max_nodes ({self.loop_closure_max_nodes}); set "
-            "loop_closure_keyframe (m), a larger scan_stride or max_scans"
-        )
 
     @property
     def tile_shift(self) -> int:

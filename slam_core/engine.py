@@ -153,9 +153,6 @@ class SlamEngine:
         if params.max_scans is not None:
             idx = idx[: params.max_scans]
         self._scan_index = idx
-        refusal = params.loop_closure_refusal(inputs.scan_t.shape[0])
-        if refusal is not None:  # refused now, not after the whole run
-            raise ParameterError(refusal)
         self._scan_t = inputs.scan_t[idx]
         self._odo = inputs.odometry.interpolate(self._scan_t)
         self._directions = inputs.beam_directions()

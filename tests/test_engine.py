@@ -310,13 +310,3 @@ def test_heading_prior_beats_dead_reckoning(world: tuple[SlamInputs, Trajectory]
     dr = _rmse_aligned(inputs.odometry.xy, gt.xy)
     assert slam < 0.4 * dr, (slam, dr)
     assert engine.state_dict()["heading_ref"].shape == (1,)
-
-
-def test_loop_closure_on_too_many_scans_is_refused_up_front(
-    world: tuple[SlamInputs, Trajectory],
-) -> None:
-    inputs, _ = world
-    params = RunParams(**FAST, loop_closure=True, loop_closure_max_nodes=50)
-    with pytest.raises(ParameterError, match="loop_closure_max_nodes"):
-        SlamEngine(inputs, params)
-    SlamEngine(inputs, params.model_copy(update={"max_scans": 50}))  # within the limit

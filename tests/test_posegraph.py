@@ -1,140 +1,234 @@
-"""The pose-graph back end: SE(2) optimisation, robust loop edges, scan matching."""
+"""The pose-graph back end: the GTSAM solver, keyframes and thinning, matching, loop
+verification on look-alike streets, and a revisit drive it corrects."""
 
 from __future__ import annotations
+
+import dataclasses
+import math
 
 import numpy as np
 import pytest
 from shared_paths import CARMEN
 
 from slam_core import posegraph as pg
+from slam_core import posegraph_loops as pl
+from slam_core import posegraph_match as pm
+from slam_core.metrics import align_se2
 
 
-def _square(n_side: int = 10, step: float = 1.0) -> np.ndarray:
-    """Poses around a square loop, ``n_side`` steps per side, ending at the start."""
-    poses = [np.zeros(3)]
-    for side in range(4):
-        for q in range(n_side):
-            inc = np.array([step, 0.0, np.pi / 2 if q == n_side - 1 else 0.0])
-            poses.append(pg.oplus(poses[-1], inc))
-        del side
-    return np.array(poses)
+# --- scenes -----------------------------------------------------------------------------
+def _lattice(period: float = 30.0, block: float = 20.0, n: int = 5) -> np.ndarray:
+    """(M, 4) wall segments [x0, y0, x1, y1] of an n x n lattice of identical square
+    blocks: every intersection looks like every other."""
+    segs = []
+    for bx in range(-1, n):
+        for by in range(-1, n):
+            x0, y0 = bx * period, by * period
+            x1, y1 = x0 + block, y0 + block
+            segs += [(x0, y0, x1, y0), (x1, y0, x1, y1), (x1, y1, x0, y1), (x0, y1, x0, y0)]
+    return np.array(segs, dtype=np.float64)
 
 
-def _chain_edges(poses: np.ndarray, sigma_xy: float = 0.05, sigma_yaw: float = 0.01) -> pg.Edges:
-    edges = pg.Edges()
-    info = pg.information(sigma_xy, sigma_yaw)
-    for i in range(poses.shape[0] - 1):
-        edges.add(i, i + 1, pg.between(poses[i], poses[i + 1]), info, False)
-    return edges
+def _scan(
+    pose: np.ndarray, walls: np.ndarray, n_beams: int = 360, reach: float = 30.0
+) -> np.ndarray:
+    """(P, 2) vehicle-frame points of a level 2D scan from ``pose`` (first hit per beam)."""
+    a = np.linspace(-np.pi, np.pi, n_beams, endpoint=False)
+    d = np.stack([np.cos(pose[2] + a), np.sin(pose[2] + a)], 1)  # (B, 2)
+    p0, e = walls[:, :2], walls[:, 2:] - walls[:, :2]  # (M, 2)
+    rel = p0 - pose[:2]
+    den = d[:, None, 0] * -e[None, :, 1] - d[:, None, 1] * -e[None, :, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (rel[None, :, 0] * -e[None, :, 1] - rel[None, :, 1] * -e[None, :, 0]) / den
+        u = (d[:, None, 0] * rel[None, :, 1] - d[:, None, 1] * rel[None, :, 0]) / den
+    hit = (np.abs(den) > 1e-12) & (t > 0) & (u >= 0) & (u <= 1)
+    t = np.where(hit, t, np.inf).min(axis=1)
+    ok = t <= reach
+    return np.stack([t[ok] * np.cos(a[ok]), t[ok] * np.sin(a[ok])], 1)
 
 
-def _drifted(poses: np.ndarray, yaw_per_step: float) -> np.ndarray:
-    """The same steps with a heading bias added to each."""
-    steps = pg.between(poses[:-1], poses[1:])
-    out = [poses[0]]
-    for z in steps:
-        out.append(pg.oplus(out[-1], z + np.array([0.0, 0.0, yaw_per_step])))
+def _route(waypoints: list[tuple[float, float]], step: float = 1.0) -> np.ndarray:
+    """(N, 3) poses every ``step`` m along straight legs between waypoints."""
+    out = []
+    for (x0, y0), (x1, y1) in zip(waypoints[:-1], waypoints[1:], strict=True):
+        length = math.hypot(x1 - x0, y1 - y0)
+        yaw = math.atan2(y1 - y0, x1 - x0)
+        for s in np.arange(0.0, length, step):
+            out.append((x0 + s * math.cos(yaw), y0 + s * math.sin(yaw), yaw))
     return np.array(out)
 
 
-def test_between_oplus_roundtrip() -> None:
+def _drifted(poses: np.ndarray, yaw_per_m: float) -> np.ndarray:
+    """The same steps with a heading bias of ``yaw_per_m`` rad per metre added."""
+    steps = pg.between(poses[:-1], poses[1:])
+    out = [poses[0]]
+    for z in steps:
+        bias = yaw_per_m * math.hypot(z[0], z[1])
+        out.append(pg.oplus(out[-1], z + np.array([0.0, 0.0, bias])))
+    return np.array(out)
+
+
+def _rmse(x: np.ndarray, ref: np.ndarray) -> float:
+    rot, t = align_se2(x[:, :2], ref[:, :2])
+    return float(np.sqrt(((x[:, :2] @ rot.T + t - ref[:, :2]) ** 2).sum(axis=1).mean()))
+
+
+# --- the solver -------------------------------------------------------------------------
+def _square(n_side: int = 10, step: float = 1.0) -> np.ndarray:
+    """Poses around a square loop, ``n_side`` steps per side, ending at the start."""
+    poses = [np.zeros(3)]
+    for _ in range(4):
+        for q in range(n_side):
+            inc = np.array([step, 0.0, np.pi / 2 if q == n_side - 1 else 0.0])
+            poses.append(pg.oplus(poses[-1], inc))
+    return np.array(poses)
+
+
+def _chain(poses: np.ndarray, sigma_xy: float = 0.05, sigma_yaw: float = 0.01) -> pg.Edges:
+    edges = pg.Edges()
+    n = poses.shape[0]
+    z = pg.between(poses[:-1], poses[1:])
+    edges.extend(
+        np.arange(n - 1), np.arange(1, n), z, pg.information(sigma_xy, sigma_yaw), pg.SEQUENTIAL
+    )
+    return edges
+
+
+def test_between_oplus_inverse_roundtrip() -> None:
     rng = np.random.default_rng(1)
     a = rng.normal(size=(20, 3))
     b = rng.normal(size=(20, 3))
     back = pg.oplus(a, pg.between(a, b))
     np.testing.assert_allclose(back[:, :2], b[:, :2], atol=1e-12)
     np.testing.assert_allclose(pg.wrap(back[:, 2] - b[:, 2]), 0.0, atol=1e-12)
+    again = pg.oplus(pg.oplus(a, b), pg.inverse(b))
+    np.testing.assert_allclose(again[:, :2], a[:, :2], atol=1e-12)
 
 
-def test_consistent_edges_recover_exact_poses() -> None:
+def test_solver_recovers_the_known_answer_from_a_noisy_start() -> None:
     truth = _square()
-    edges = _chain_edges(truth)
-    edges.add(0, truth.shape[0] - 1, pg.between(truth[0], truth[-1]), np.eye(3) * 400, True)
-    start = truth + np.random.default_rng(0).normal(scale=[0.2, 0.2, 0.05], size=truth.shape)
+    edges = _chain(truth)
+    edges.add(0, truth.shape[0] - 1, pg.between(truth[0], truth[-1]), np.eye(3) * 400, pg.LOOP)
+    start = truth + np.random.default_rng(0).normal(scale=[0.3, 0.3, 0.05], size=truth.shape)
     start[0] = truth[0]
-    out = pg.optimise(start, edges)
-    np.testing.assert_allclose(out[:, :2], truth[:, :2], atol=1e-6)
+    out = pg.solve(start, edges)
+    np.testing.assert_allclose(out[:, :2], truth[:, :2], atol=1e-5)
     np.testing.assert_allclose(pg.wrap(out[:, 2] - truth[:, 2]), 0.0, atol=1e-6)
+    assert np.array_equal(out, pg.solve(start, edges))  # deterministic
 
 
-def _loop_fix(false_edge: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def test_loop_closes_drift_and_false_loop_is_switched_off() -> None:
     truth = _square()
     drifted = _drifted(truth, 0.01)
-    edges = _chain_edges(drifted)
-    loop_info = pg.information(0.05, 0.01)
+    edges = _chain(drifted)
     n = truth.shape[0]
-    # loop edges: the end and a few nodes before it seen from the start, as a matcher would
     for a, b in ((0, n - 1), (1, n - 2), (0, n - 2)):
-        edges.add(a, b, pg.between(truth[a], truth[b]), loop_info, True)
-    if false_edge:  # node 20 (opposite corner) claimed 1 m from node 5
-        edges.add(5, 20, np.array([1.0, 0.0, 0.0]), loop_info, True)
+        edges.add(a, b, pg.between(truth[a], truth[b]), pg.information(0.05, 0.01), pg.LOOP)
+    edges.add(5, 20, np.array([1.0, 0.0, 0.0]), pg.information(0.05, 0.01), pg.LOOP)  # false
     out = drifted
     for phi in (1e4, 1e3, 1e2, 5.0):
-        out = pg.optimise(out, edges, phi=phi)
-    return truth, drifted, out
-
-
-def test_loop_edge_corrects_drift() -> None:
-    truth, drifted, out = _loop_fix(False)
+        out = pg.solve(out, edges, phi)
     before = np.linalg.norm(drifted[:, :2] - truth[:, :2], axis=1).max()
     after = np.linalg.norm(out[:, :2] - truth[:, :2], axis=1).max()
-    assert before > 1.0
-    assert after < 0.1 * before
+    assert before > 1.0 and after < 0.1 * before
+    assert pg.edge_weights(out, edges, 5.0)[-1] < 0.01
 
 
-def test_false_loop_edge_is_switched_off() -> None:
-    truth, drifted, out = _loop_fix(True)
-    edges = _chain_edges(drifted)
-    edges.add(5, 20, np.array([1.0, 0.0, 0.0]), pg.information(0.05, 0.01), True)
-    w = pg.edge_weights(out, edges, 5.0)
-    assert w[-1] < 0.01  # the false edge is switched off
-    after = np.linalg.norm(out[:, :2] - truth[:, :2], axis=1).max()
-    assert after < 0.3
-
-
-def _room_scan(pose: np.ndarray, n_beams: int = 180) -> np.ndarray:
-    """Vehicle-frame points of a 10 x 6 m room with a pillar, seen from ``pose``."""
-    walls = [((-5, -3), (5, -3)), ((5, -3), (5, 3)), ((5, 3), (-5, 3)), ((-5, 3), (-5, -3))]
-    walls += [((1, -1), (2, -1)), ((2, -1), (2, 0.5)), ((2, 0.5), (1, 0.5)), ((1, 0.5), (1, -1))]
-    angles = np.linspace(-np.pi, np.pi, n_beams, endpoint=False)
-    pts = []
-    for a in angles:
-        d = np.array([np.cos(pose[2] + a), np.sin(pose[2] + a)])
-        best = np.inf
-        for (x0, y0), (x1, y1) in walls:
-            e = np.array([x1 - x0, y1 - y0], dtype=float)
-            m = np.array([d, -e]).T
-            if abs(np.linalg.det(m)) < 1e-12:
-                continue
-            t, u = np.linalg.solve(m, np.array([x0, y0]) - pose[:2])
-            if t > 0 and 0 <= u <= 1:
-                best = min(best, t)
-        pts.append([best * np.cos(a), best * np.sin(a)])
-    return np.array(pts)
-
-
-def test_match_scan_recovers_offset() -> None:
-    p = pg.BackendParams()
-    map_poses = np.array([[-2.0, 0.0, 0.0], [-1.5, 1.0, 0.3]])
-    points = [_room_scan(q) for q in map_poses]
-    coarse = pg.build_grid(map_poses, points, np.zeros(2), p.coarse_resolution, params=p)
-    fine = pg.build_grid(map_poses, points, np.zeros(2), p.fine_resolution, params=p)
-    truth = np.array([-1.0, -1.5, 0.5])
-    guess = truth + np.array([0.7, -0.5, np.deg2rad(4.0)])
-    m = pg.match_scan(coarse, fine, guess, _room_scan(truth), p)
-    assert np.hypot(*(m.pose[:2] - truth[:2])) < 0.05
-    assert abs(pg.wrap(m.pose[2] - truth[2])) < np.deg2rad(0.5)
-    # a rectangular room is nearly symmetric: the second peak is close, but clear
-    assert m.score > p.min_score and m.second < 0.9
-
-
-def test_keyframes_carry() -> None:
-    poses = _square(n_side=20, step=0.25)
-    key = pg.keyframes(poses, 0.5, np.inf)
+# --- keyframes --------------------------------------------------------------------------
+def test_keyframes_thin_instead_of_refusing_and_carry_follows() -> None:
+    poses = _route([(0, 0), (400, 0), (400, 300)], step=0.1)  # 7000 poses, 700 m
+    t_ns = np.arange(poses.shape[0], dtype=np.int64) * 10_000_000
+    p = pl.BackendParams(max_nodes=200)
+    key, distance = pl.thinned_keyframes(poses, t_ns, p)
+    assert key.shape[0] <= 200 and distance > p.keyframe_distance
     assert key[0] == 0 and key[-1] == poses.shape[0] - 1
+    full, d_full = pl.thinned_keyframes(poses, t_ns, pl.BackendParams())
+    assert d_full == 1.0 and 700 <= full.shape[0] <= 705
     shifted = poses[key] + np.array([1.0, 2.0, 0.0])
-    out = pg.carry(poses, key, shifted)
-    np.testing.assert_allclose(out, poses + np.array([1.0, 2.0, 0.0]), atol=1e-12)
+    np.testing.assert_allclose(pl.carry(poses, key, shifted), poses + [1.0, 2.0, 0.0], atol=1e-9)
+
+
+# --- matching and verification ----------------------------------------------------------
+def test_match_recovers_an_offset_on_the_lattice() -> None:
+    walls = _lattice()
+    p = pl.BackendParams()
+    map_poses = _route([(25.0, 25.0), (45.0, 25.0)])
+    points = [_scan(q, walls) for q in map_poses]
+    coarse = pm.field_of(pm.build_grid(map_poses, points, np.zeros(2), 0.4), 0.6, 30)
+    fine = pm.field_of(pm.build_grid(map_poses, points, np.zeros(2), 0.2), 0.4, 10)
+    truth = np.array([30.0, 26.0, 0.3])
+    guess = truth + np.array([1.5, -1.0, np.deg2rad(3.0)])
+    m = pm.match(
+        coarse,
+        fine,
+        pm.Search(0.4, 0.6, 3.0, 6.0, 1.0),
+        pm.Search(0.2, 0.4, 0.6, 1.5, 0.25),
+        guess,
+        _scan(truth, walls),
+        2.0,
+        np.deg2rad(4.0),
+    )
+    assert np.hypot(*(m.pose[:2] - truth[:2])) < 0.15  # 1.8 m and 3 deg off at the start
+    assert abs(pg.wrap(m.pose[2] - truth[2])) < np.deg2rad(0.5)
+    assert pl.verify_match(m, guess, np.diag([4.0, 4.0, 0.01]), p) is None
+
+
+def test_pcm_keeps_the_consistent_loops_and_drops_a_look_alike_group() -> None:
+    """Loops of a revisit, plus a smaller group that claims the look-alike intersection one
+    block (30 m) along: each group is self-consistent, only the larger one survives; and
+    a lone loop without a consistent neighbour is not trusted."""
+    truth = _route([(25, 25), (115, 25), (115, 85), (25, 85), (25, 25), (85, 25)])
+    p = pl.BackendParams()
+    dist = pl.travelled(truth)
+    cov = np.diag([0.04, 0.04, 1e-4])
+    true_pairs = [(j, j + 300) for j in range(2, 40, 4)]  # the revisit of the first street
+    loops = [pl.Loop(j, i, pg.between(truth[j], truth[i]), cov) for j, i in true_pairs]
+    shift = np.array([30.0, 0.0, 0.0])  # the claimed match is the next intersection east
+    false = [pl.Loop(j, i, pg.between(truth[j] + shift, truth[i]), cov) for j, i in true_pairs[:4]]
+    lone = pl.Loop(60, 200, pg.between(truth[60], truth[200]) + np.array([0.0, 5.0, 0.0]), cov)
+    keep = pl.consistent_set([*loops, *false, lone], truth, dist, p)
+    assert keep[: len(loops)].all()
+    assert not keep[len(loops) :].any()
+
+
+def _lattice_drive() -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
+    """Truth, drifted front-end poses and scans of a drive round two blocks of the
+    lattice and back along its first street (a revisit through look-alike intersections)."""
+    walls = _lattice()
+    truth = _route([(25, 25), (115, 25), (115, 85), (25, 85), (25, 25), (85, 25)])
+    drifted = _drifted(truth, np.deg2rad(0.01))
+    return truth, drifted, [_scan(q, walls) for q in truth]
+
+
+def test_revisit_drive_is_corrected_and_no_false_loop_is_kept() -> None:
+    truth, drifted, points = _lattice_drive()
+    p = pl.BackendParams()
+    result = pl.optimise_keyframes(drifted, points, np.zeros(2), p)
+    # every kept loop is the true relative pose, none one block off
+    assert result.stats.accepted >= 5
+    for lp in result.loops:
+        err = pg.between(pg.between(truth[lp.j], truth[lp.i]), lp.z)
+        assert np.hypot(err[0], err[1]) < 0.5, lp
+    before, after = _rmse(drifted, truth), _rmse(result.poses, truth)
+    assert before > 0.5  # the drift the front end leaves: 2.8 m off on its return
+    assert after < 0.1 and after < 0.1 * before
+
+
+def test_uncertainty_spanning_two_look_alike_intersections_closes_no_loop() -> None:
+    """When the pose uncertainty is as large as the blocks, the search window holds two
+    or more identical intersections: every match is ambiguous and none is closed."""
+    truth, drifted, points = _lattice_drive()
+    wide = dataclasses.replace(
+        pl.BackendParams.for_resolution(0.5),
+        chain_q_xy=4.0,  # 3 sigma > 30 m after 20 m of path
+        search_xy=36.0,
+        submap_half=40.0,  # the scans reach 30 m: a submap over the whole window
+    )
+    result = pl.optimise_keyframes(drifted, points, np.zeros(2), wide)
+    assert result.stats.matched > 0
+    assert result.stats.accepted == 0
+    assert result.stats.ambiguous == result.stats.matched
+    np.testing.assert_array_equal(result.poses, drifted)
 
 
 @pytest.mark.skipif(
@@ -144,7 +238,6 @@ def test_aces_backend_improves_a_drifted_trajectory() -> None:
     """Real ACES scans: the reference trajectory with a heading drift added, corrected by
     the back end (without running the particle filter, to stay fast)."""
     from slam_core.io.carmen import read_carmen
-    from slam_core.metrics import align_se2
 
     log = read_carmen(CARMEN / "aces-corrected.log.gz")
     n = 280
@@ -152,14 +245,9 @@ def test_aces_backend_improves_a_drifted_trajectory() -> None:
     a = np.asarray(log.beam_angles, dtype=np.float64)
     dirs = np.stack([np.cos(a), np.sin(a), np.zeros_like(a)], axis=1)
     tr = np.array([log.laser_offset_x, 0.0, 0.3])
-    points = pg.scan_points(log.ranges[:n], dirs, tr, 0.1, 40.0)
-    drifted = _drifted(ref, np.deg2rad(0.01))
-
-    def rmse(x: np.ndarray) -> float:
-        rot, t = align_se2(x[:, :2], ref[:, :2])
-        return float(np.sqrt(((x[:, :2] @ rot.T + t - ref[:, :2]) ** 2).sum(axis=1).mean()))
-
-    p = pg.BackendParams(rounds=2)
-    result = pg.optimise_trajectory(drifted, points, tr[:2], p, odometry=drifted)
-    assert result.n_loops > 0
-    assert rmse(result.poses) < 0.5 * rmse(drifted)
+    points = pm.scan_points(log.ranges[:n], dirs, tr, 0.1, 40.0)
+    drifted = _drifted(ref, np.deg2rad(0.05))
+    p = pl.BackendParams.for_resolution(0.05, rounds=2)
+    result = pl.optimise_keyframes(drifted, points, tr[:2], p, odometry=drifted)
+    assert result.stats.accepted > 0
+    assert _rmse(result.poses, ref) < 0.5 * _rmse(drifted, ref)

@@ -74,9 +74,6 @@ def create_job(
             status.HTTP_422_UNPROCESSABLE_CONTENT,
             f"chunk_scans: must be at most {settings.max_chunk_scans}, got {chunk_scans}",
         )
-    refusal = body.params.loop_closure_refusal(int(dataset.get("facts", {}).get("scans", 0)))
-    if refusal is not None:  # the worker would refuse it too, but only after queueing
-        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, f"params.{refusal}")
     job = jobs.create(
         owner=owner,
         dataset_id=body.dataset_id,

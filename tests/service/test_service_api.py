@@ -434,21 +434,6 @@ def test_unknown_top_level_field_and_bad_chunk_size_are_422(
     _assert_refused(missing, 404, "no dataset")
 
 
-def test_loop_closure_over_too_many_scans_is_422_at_submission(
-    api_url: str, drive_dataset: dict[str, object]
-) -> None:
-    """The back end's node limit is checked against the dataset's scans before queueing."""
-    params = {"loop_closure": True, "loop_closure_max_nodes": 10}
-    before = httpx.get(f"{api_url}/v1/jobs", headers=_auth()).json()["count"]
-    response = httpx.post(
-        f"{api_url}/v1/jobs",
-        json={"dataset_id": drive_dataset["id"], "params": params},
-        headers=_auth(),
-    )
-    _assert_refused(response, 422, "loop_closure_max_nodes", "back-end nodes")
-    assert httpx.get(f"{api_url}/v1/jobs", headers=_auth()).json()["count"] == before
-
-
 def test_bad_state_filter_is_422(api_url: str) -> None:
     response = httpx.get(f"{api_url}/v1/jobs", params={"state": "sleeping"}, headers=_auth())
     assert response.status_code == 422

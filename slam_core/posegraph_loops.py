@@ -1,0 +1,713 @@
+"""Loop closure over a keyframe pose graph: candidates, matching, verification, solving.
+
+The particle filter keeps one map built from its estimate, so the drift it gathers while
+exploring stays in the map and the trajectory. This module takes the filter's poses at
+keyframes (``keyframes``: every ``keyframe_distance`` m, ``keyframe_yaw`` rad or
+``keyframe_time`` s) with their scans and
+
+1. chains them with sequential edges: the filter's step (at laser-log scale refined by
+   matching each keyframe's scan to the one before, ``seq_refine``) and the odometry's
+   step, each with its covariance;
+2. proposes loop candidates from the pose uncertainty: the relative uncertainty of two
+   keyframes is that of a random walk in position and heading along the travelled path
+   between them (``chain_sigma``), or, once loops are closed, along the shorter way
+   through the nearest closed loop; a keyframe ``j`` far back along the path is a
+   candidate of query keyframe ``i`` when their estimated poses are within
+   ``gate_sigmas`` of that uncertainty (at most ``search_xy``);
+3. matches the local cloud of ``i`` (the scans of the keyframes within ``query_half`` m of
+   path, in ``i``'s frame) against a submap of the keyframes within ``submap_half`` m of
+   path around ``j``: coarse correlative search over the whole gate, then fine
+   (``slam_core.posegraph_match``, the engine's grid and likelihood-field kernels);
+4. verifies a match three ways, so that repetitive streets do not close false loops:
+   the score (``min_score`` of the points), the ambiguity (the best coarse peak outside
+   ``exclusion`` of the best must be below ``max_second`` of it: two look-alike
+   intersections inside the window, or a street without features along it, fail), and a
+   Mahalanobis gate of the correction against the graph's own prediction; then the loops
+   that pass must be pairwise consistent (Pairwise Consistent Measurement set
+   maximisation, Mangelson et al. 2018: the cycle of two loops and the chain between
+   their ends must close within its covariance): the largest consistent set is kept, and
+   a loop without a consistent neighbour (another loop within ``group_travel`` m of path)
+   is dropped;
+5. solves the graph with GTSAM (``slam_core.posegraph.solve``; loop edges robust, their
+   DCS kernel annealed from ``dcs_anneal`` to ``dcs_phi``) and repeats from 2 for a few
+   ``rounds``: after a solve, candidates that were out of reach come within it.
+
+Poses (K, 3) [x, y, yaw] world, m and rad; scan points (P, 2) vehicle frame, m.
+Deterministic: no randomness; ties are broken by index.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from slam_core import posegraph as pg
+from slam_core.likelihood import FieldWindow
+from slam_core.posegraph_match import (
+    MapModel,
+    Match,
+    Search,
+    build_grid,
+    correlate,
+    field_of,
+    local_cloud,
+    match,
+    match_covariance,
+)
+
+CHI2_3DOF_999 = 16.27  # 99.9 % quantile of chi2 with 3 degrees of freedom
+
+
+@dataclass(frozen=True)
+class BackendParams:
+    """Settings of the back end (m, rad, s unless named ``_deg``); ``for_resolution``
+    scales the lengths to the run's cell size (0.2 m: a car; 0.05 m: a laser log)."""
+
+    # --- keyframes -------------------------------------------------------------------
+    keyframe_distance: float = 1.0
+    keyframe_yaw: float = math.radians(10.0)
+    keyframe_time: float = 5.0  # a keyframe at least this often while moving
+    max_nodes: int = 20000  # more keyframes: the distance grows until they fit (thinning)
+    # --- sequential edges: the filter's step -------------------------------------------
+    seq_sigma_xy: float = 0.02  # floor of a step's translation std
+    seq_q_xy: float = 0.02**2  # plus this variance per metre of the step
+    # The filter's heading is noisy but bounded (its map holds it): a loose yaw per step,
+    # not a random walk, or a loop's small yaw correction would swing the chain about.
+    seq_sigma_yaw_deg: float = 0.3
+    seq_q_yaw: float = 0.0  # rad^2 per metre
+    seq_refine: bool = False  # refine the step by matching to the keyframe before
+    seq_search: float = 0.3
+    seq_search_yaw_deg: float = 3.0
+    seq_yaw_step_deg: float = 0.5
+    seq_min_score: float = 0.3
+    odo_sigma_xy: float = 0.01  # odometry edges: std floor (m) ...
+    odo_frac: float = 0.03  # ... plus this fraction of the step length
+    odo_sigma_yaw_deg: float = 2.0
+    odo_yaw_frac: float = 0.05  # ... plus this fraction of the turn
+    # --- uncertainty along the chain (gating) ------------------------------------------
+    chain_q_xy: float = 0.05**2  # m^2 per metre of path
+    chain_q_yaw: float = math.radians(0.05) ** 2  # rad^2 per metre of path ...
+    chain_max_yaw_deg: float = 1.0  # ... up to this std (the map bounds the heading error)
+    gate_sigmas: float = 3.0
+    # --- loop candidates ---------------------------------------------------------------
+    min_travel: float = 20.0  # path between j and i
+    query_spacing: float = 4.0  # a query keyframe every this many metres of path
+    query_half: float = 2.0  # the query cloud: keyframes within this of path
+    query_points: int = 400  # at most this many query points (evenly subsampled)
+    submap_half: float = 10.0  # the submap: keyframes within this of path around j
+    max_candidates: int = 2  # distinct earlier visits per query per round
+    # --- matching ----------------------------------------------------------------------
+    coarse_resolution: float = 0.4
+    coarse_sigma: float = 0.6
+    search_xy: float = 8.0  # largest +- of the coarse search (and of the gate)
+    min_search_xy: float = 1.0
+    search_yaw_deg: float = 8.0
+    coarse_yaw_step_deg: float = 1.0
+    fine_resolution: float = 0.2
+    fine_sigma: float = 0.4
+    fine_search: float = 0.8
+    fine_search_yaw_deg: float = 1.5
+    fine_yaw_step_deg: float = 0.25
+    match_temperature: float = 1.0  # score units (points) of a step match's covariance
+    # --- verification ------------------------------------------------------------------
+    min_points: int = 40
+    min_score: float = 0.5  # fine score / number of points
+    max_second: float = 0.8  # second best coarse peak / best
+    exclusion: float = 2.0  # the second best is sought outside this (m, in x or y) ...
+    exclusion_yaw_deg: float = 4.0  # ... or this far in yaw
+    mahalanobis: float = CHI2_3DOF_999
+    pcm: float = CHI2_3DOF_999
+    group_travel: float = 30.0  # a loop needs a consistent one within this much path
+    pcm_travel: float = 300.0  # loops farther apart are not compared
+    loop_sigma_xy: float = 0.2
+    loop_sigma_yaw_deg: float = 0.5
+    # --- optimisation ------------------------------------------------------------------
+    dcs_phi: float = 5.0
+    dcs_anneal: tuple[float, ...] = (1e4, 1e3, 1e2)
+    rounds: int = 3
+    anchor_decay: float = np.inf  # m of path: weight of a pose in the anchoring, 1 / (1 + s / this)
+    map_model: MapModel = field(default_factory=MapModel)
+
+    @classmethod
+    def for_resolution(cls, resolution: float, **overrides: object) -> BackendParams:
+        """Lengths in proportion to the cell size (the defaults are those of 0.2 m)."""
+        f = resolution / 0.2
+        lengths = (
+            "keyframe_distance",
+            "seq_sigma_xy",
+            "min_travel",
+            "query_spacing",
+            "query_half",
+            "submap_half",
+            "coarse_resolution",
+            "coarse_sigma",
+            "search_xy",
+            "min_search_xy",
+            "fine_resolution",
+            "fine_sigma",
+            "fine_search",
+            "exclusion",
+            "loop_sigma_xy",
+            "group_travel",
+            "pcm_travel",
+        )
+        base = cls()
+        scaled: dict[str, object] = {k: getattr(base, k) * f for k in lengths}
+        if resolution <= 0.1:
+            # a laser log's: short dense scans, so refine the steps by scan matching; a
+            # filter that may break its map in tight rooms, so a wider uncertainty
+            scaled.update(
+                seq_refine=True,
+                chain_q_xy=0.1**2,
+                chain_q_yaw=math.radians(0.2) ** 2,
+                chain_max_yaw_deg=5.0,
+                search_xy=3.0,
+                search_yaw_deg=10.0,
+            )
+        return replace(base, **{**scaled, **overrides})  # type: ignore[arg-type]
+
+
+# --- keyframes --------------------------------------------------------------------------
+def keyframes(
+    poses: np.ndarray,
+    distance: float,
+    yaw: float,
+    t_ns: np.ndarray | None = None,
+    time_s: float = np.inf,
+) -> np.ndarray:
+    """(K,) indices of keyframes of ``poses`` (N, 3): the first pose, then each pose at
+    least ``distance`` m or ``yaw`` rad from the last keyframe, or ``time_s`` after it
+    (``t_ns`` (N,) stamps) if it moved at all; and the last pose."""
+    xs, ys, th = poses[:, 0].tolist(), poses[:, 1].tolist(), poses[:, 2].tolist()
+    ts = (t_ns.astype(np.float64) * 1e-9).tolist() if t_ns is not None else [0.0] * len(xs)
+    keep = [0]
+    k = 0
+    for q in range(1, len(xs)):
+        d = math.hypot(xs[q] - xs[k], ys[q] - ys[k])
+        turn = abs((th[q] - th[k] + math.pi) % (2 * math.pi) - math.pi)
+        if d >= distance or turn >= yaw or (ts[q] - ts[k] >= time_s and d + turn > 1e-3):
+            keep.append(q)
+            k = q
+    if keep[-1] != len(xs) - 1:
+        keep.append(len(xs) - 1)
+    return np.array(keep, dtype=np.int64)
+
+
+def thinned_keyframes(
+    poses: np.ndarray, t_ns: np.ndarray, params: BackendParams
+) -> tuple[np.ndarray, float]:
+    """Keyframes (``keyframes``) and the distance used: ``keyframe_distance``, grown until
+    there are at most ``max_nodes`` (a long drive is thinned, never refused)."""
+    p = params
+    d = p.keyframe_distance
+    while True:
+        key = keyframes(poses, d, p.keyframe_yaw, t_ns, p.keyframe_time)
+        if key.shape[0] <= p.max_nodes:
+            return key, d
+        d *= 1.25 * key.shape[0] / p.max_nodes
+
+
+def carry(poses: np.ndarray, key: np.ndarray, key_new: np.ndarray) -> np.ndarray:
+    """All (N, 3) ``poses`` moved with the correction of the keyframes ``key`` (K,),
+    corrected to ``key_new`` (K, 3): linear in path between the corrections of the
+    keyframes before and after each pose, so the trajectory stays continuous."""
+    n = poses.shape[0]
+    after = np.clip(np.searchsorted(key, np.arange(n), side="left"), 0, key.shape[0] - 1)
+    before = np.clip(after - 1, 0, None)
+    before = np.where(key[after] == np.arange(n), after, before)
+    dist = travelled(poses)
+    span = dist[key[after]] - dist[key[before]]
+    w = np.where(span > 0, (dist - dist[key[before]]) / np.where(span > 0, span, 1.0), 0.0)
+    w = np.clip(w, 0.0, 1.0)[:, None]
+    via_before = pg.oplus(key_new[before], pg.between(poses[key[before]], poses))
+    via_after = pg.oplus(key_new[after], pg.between(poses[key[after]], poses))
+    d = via_after - via_before
+    d[:, 2] = pg.wrap(d[:, 2])
+    out = via_before + w * d
+    out[:, 2] = poses[:, 2] + pg.wrap(out[:, 2] - poses[:, 2])
+    return out
+
+
+def travelled(poses: np.ndarray) -> np.ndarray:
+    """(N,) path length from the first pose (m)."""
+    step = np.hypot(*np.diff(poses[:, :2], axis=0).T)
+    return np.concatenate([[0.0], np.cumsum(step)])
+
+
+# --- uncertainty ------------------------------------------------------------------------
+def chain_sigma(travel: np.ndarray | float, params: BackendParams) -> tuple[np.ndarray, np.ndarray]:
+    """(position std (m), yaw std (rad)) of the relative pose of two keyframes ``travel``
+    m of path apart: a random walk in position (``chain_q_xy``) and in heading
+    (``chain_q_yaw``, bounded by ``chain_max_yaw_deg``: the filter's map holds its heading,
+    so its position error grows about as the square root of the path, bench/RESULTS.md)."""
+    d = np.abs(np.asarray(travel, dtype=np.float64))
+    var_yaw = np.minimum(params.chain_q_yaw * d, math.radians(params.chain_max_yaw_deg) ** 2)
+    return np.sqrt(params.chain_q_xy * d), np.sqrt(var_yaw)
+
+
+def chain_cov(travel: np.ndarray, params: BackendParams) -> np.ndarray:
+    """(..., 3, 3) diagonal covariances of ``chain_sigma``."""
+    s_pos, s_yaw = chain_sigma(travel, params)
+    out = np.zeros((*np.shape(travel), 3, 3))
+    out[..., 0, 0] = out[..., 1, 1] = s_pos**2
+    out[..., 2, 2] = s_yaw**2 + 1e-12
+    return out
+
+
+def effective_travel(dist: np.ndarray, anchors: np.ndarray) -> np.ndarray:
+    """(K,) path from each keyframe to the nearest keyframe in ``anchors`` (the ends of
+    closed loops; inf without any): the chain uncertainty through a closed loop."""
+    if anchors.size == 0:
+        return np.full(dist.shape[0], np.inf)
+    a = np.sort(dist[np.unique(anchors)])
+    pos = np.searchsorted(a, dist)
+    lo = np.abs(dist - a[np.clip(pos - 1, 0, a.size - 1)])
+    hi = np.abs(a[np.clip(pos, 0, a.size - 1)] - dist)
+    return np.minimum(lo, hi)
+
+
+# --- graph ------------------------------------------------------------------------------
+def sequential_edges(
+    poses: np.ndarray,
+    points: Sequence[np.ndarray],
+    sensor_xy: np.ndarray,
+    params: BackendParams,
+    odometry: np.ndarray | None = None,
+) -> pg.Edges:
+    """Edges ``k -> k + 1`` between keyframes: the filter's step (std floor ``seq_sigma_*``
+    plus ``seq_q_*`` per metre), refined by scan matching with ``seq_refine`` (scan ``k + 1``
+    on the field of scan ``k``, from the odometry's step; information from the score
+    volume); with ``odometry`` (K, 3) also the odometry's step."""
+    p = params
+    n = poses.shape[0]
+    z = pg.between(poses[:-1], poses[1:])
+    length = np.hypot(z[:, 0], z[:, 1])
+    var_yaw = math.radians(p.seq_sigma_yaw_deg) ** 2 + p.seq_q_yaw * length
+    info = pg.informations(p.seq_sigma_xy**2 + p.seq_q_xy * length, var_yaw)
+    if p.seq_refine:
+        _refine_steps(poses, points, sensor_xy, p, odometry, z, info)
+    edges = pg.Edges()
+    edges.extend(np.arange(n - 1), np.arange(1, n), z, info, pg.SEQUENTIAL)
+    if odometry is not None:
+        zo = pg.between(odometry[:-1], odometry[1:])
+        sxy = p.odo_sigma_xy + p.odo_frac * np.hypot(zo[:, 0], zo[:, 1])
+        syaw = math.radians(p.odo_sigma_yaw_deg) + p.odo_yaw_frac * np.abs(zo[:, 2])
+        oinfo = pg.informations(sxy**2, syaw**2)
+        edges.extend(np.arange(n - 1), np.arange(1, n), zo, oinfo, pg.ODOMETRY)
+    return edges
+
+
+def _refine_steps(
+    poses: np.ndarray,
+    points: Sequence[np.ndarray],
+    sensor_xy: np.ndarray,
+    p: BackendParams,
+    odometry: np.ndarray | None,
+    z: np.ndarray,
+    info: np.ndarray,
+) -> None:
+    """Replace the steps ``z`` (K-1, 3) and their ``info`` in place by scan matches."""
+    search = Search(
+        p.fine_resolution, p.fine_sigma, p.seq_search, p.seq_search_yaw_deg, p.seq_yaw_step_deg
+    )
+    pad = int(math.ceil(p.seq_search / p.fine_resolution)) + 3
+    floor_yaw = math.radians(p.seq_sigma_yaw_deg)
+    for k in range(poses.shape[0] - 1):
+        if min(points[k + 1].shape[0], points[k].shape[0]) < p.min_points:
+            continue
+        guess = (
+            poses[k + 1]
+            if odometry is None
+            else pg.oplus(poses[k], pg.between(*odometry[k : k + 2]))
+        )
+        grid = build_grid(poses, points, sensor_xy, p.fine_resolution, [k], p.map_model)
+        pose, score, vol, yaw = correlate(
+            field_of(grid, p.fine_sigma, pad), search, guess, points[k + 1]
+        )
+        if score / points[k + 1].shape[0] < p.seq_min_score:
+            continue
+        z[k] = pg.between(poses[k], pose)
+        cov_world = match_covariance(vol, yaw, p.fine_resolution, p.match_temperature)
+        c, s = math.cos(poses[k, 2]), math.sin(poses[k, 2])
+        rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+        floor = np.diag([p.seq_sigma_xy**2, p.seq_sigma_xy**2, floor_yaw**2])
+        info[k] = np.linalg.inv(rot @ cov_world @ rot.T + floor)
+
+
+@dataclass(frozen=True)
+class Loop:
+    """A verified loop hypothesis: ``z`` (3,) keyframe ``i``'s pose in keyframe ``j``'s
+    frame (``j`` earlier), ``cov`` (3, 3) its covariance in ``j``'s frame."""
+
+    j: int
+    i: int
+    z: np.ndarray
+    cov: np.ndarray
+
+
+@dataclass
+class LoopStats:
+    """Counts of what loop detection did (summed over rounds)."""
+
+    queries: int = 0
+    candidates: int = 0
+    matched: int = 0
+    weak: int = 0
+    ambiguous: int = 0
+    mahalanobis: int = 0
+    inconsistent: int = 0
+    accepted: int = 0
+    rounds: list[int] = field(default_factory=list)
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "queries": self.queries,
+            "candidates": self.candidates,
+            "matched": self.matched,
+            "rejected_weak": self.weak,
+            "rejected_ambiguous": self.ambiguous,
+            "rejected_mahalanobis": self.mahalanobis,
+            "rejected_inconsistent": self.inconsistent,
+            "accepted": self.accepted,
+            "accepted_per_round": list(self.rounds),
+        }
+
+
+class Submaps:
+    """Likelihood fields (coarse, fine) of submaps around keyframes, built on demand and
+    kept for the few most recent (queries along a revisit hit the same ones)."""
+
+    def __init__(
+        self,
+        poses: np.ndarray,
+        points: Sequence[np.ndarray],
+        sensor_xy: np.ndarray,
+        dist: np.ndarray,
+        params: BackendParams,
+        keep: int = 12,
+    ) -> None:
+        self.poses, self.points, self.sensor_xy, self.dist, self.p = (
+            poses,
+            points,
+            sensor_xy,
+            dist,
+            params,
+        )
+        self.keep = keep
+        self._cache: OrderedDict[int, tuple[FieldWindow, FieldWindow] | None] = OrderedDict()
+
+    def centre(self, j: int) -> int:
+        """The submap used for candidate ``j``: the one centred on the keyframe at the
+        nearest multiple of ``submap_half`` m of path (neighbouring candidates share it)."""
+        step = self.p.submap_half
+        target = round(self.dist[j] / step) * step
+        return int(np.clip(np.searchsorted(self.dist, target), 0, self.dist.shape[0] - 1))
+
+    def fields(self, c: int) -> tuple[FieldWindow, FieldWindow] | None:
+        if c in self._cache:
+            self._cache.move_to_end(c)
+            return self._cache[c]
+        p = self.p
+        # the scans reach far beyond the search window, so a look-alike place inside it
+        # is in the submap too and shows as a second peak
+        reach = p.submap_half + p.query_spacing
+        near = np.nonzero(np.abs(self.dist - self.dist[c]) <= reach)[0]
+        nodes = [q for q in near.tolist() if self.points[q].shape[0] >= p.min_points]
+        out = None
+        if nodes:
+            pad_c = int(math.ceil(p.search_xy / p.coarse_resolution)) + 3
+            pad_f = int(math.ceil(p.fine_search / p.fine_resolution)) + 3
+            coarse = build_grid(
+                self.poses, self.points, self.sensor_xy, p.coarse_resolution, nodes, p.map_model
+            )
+            fine = build_grid(
+                self.poses, self.points, self.sensor_xy, p.fine_resolution, nodes, p.map_model
+            )
+            out = (field_of(coarse, p.coarse_sigma, pad_c), field_of(fine, p.fine_sigma, pad_f))
+        self._cache[c] = out
+        if len(self._cache) > self.keep:
+            self._cache.popitem(last=False)
+        return out
+
+
+def loop_candidates(
+    poses: np.ndarray,
+    i: int,
+    dist: np.ndarray,
+    reach: np.ndarray,
+    params: BackendParams,
+) -> list[int]:
+    """Earlier keyframes ``j`` for query ``i``: at least ``min_travel`` m of path back (and
+    beyond the reach of ``j``'s submap) and within ``reach[j]`` m of it; the nearest of
+    each distinct earlier visit (runs of consecutive candidates), nearest visits first, at
+    most ``max_candidates``."""
+    p = params
+    # so far back that neither the submap nor the query cloud holds the other's scans
+    back = max(p.min_travel, 1.5 * p.submap_half + p.search_xy + p.query_half)
+    js = np.nonzero(dist[i] - dist[:i] >= back)[0]
+    if js.size == 0:
+        return []
+    d = np.hypot(poses[js, 0] - poses[i, 0], poses[js, 1] - poses[i, 1])
+    near = d <= reach[js]
+    js, d = js[near], d[near]
+    if js.size == 0:
+        return []
+    visit = np.concatenate([[0], np.cumsum(np.diff(dist[js]) > 2 * p.submap_half)])
+    best: dict[int, tuple[float, int]] = {}
+    for v, j, dj in zip(visit.tolist(), js.tolist(), d.tolist(), strict=True):
+        if v not in best or dj < best[v][0]:
+            best[v] = (dj, j)
+    ranked = sorted(best.values())
+    return [j for _, j in ranked[: p.max_candidates]]
+
+
+def _query_cloud(
+    poses: np.ndarray, points: Sequence[np.ndarray], dist: np.ndarray, i: int, p: BackendParams
+) -> np.ndarray:
+    nodes = np.nonzero(np.abs(dist - dist[i]) <= p.query_half)[0].tolist()
+    cloud = local_cloud(poses, points, nodes, i, p.coarse_resolution / 2.0)
+    if cloud.shape[0] > p.query_points:  # evenly thinned, deterministic
+        cloud = cloud[np.linspace(0, cloud.shape[0] - 1, p.query_points).astype(np.int64)]
+    return cloud
+
+
+def verify_match(
+    m: Match,
+    guess: np.ndarray,
+    prior_cov: np.ndarray,
+    params: BackendParams,
+) -> str | None:
+    """Why the match ``m`` of a query predicted at ``guess`` (3,) with covariance
+    ``prior_cov`` (3, 3, world frame) is rejected ('weak', 'ambiguous', 'mahalanobis'),
+    or None if it passes."""
+    p = params
+    if m.score < p.min_score:
+        return "weak"
+    if m.second > p.max_second:
+        return "ambiguous"
+    e = m.pose - guess
+    e[2] = float(pg.wrap(e[2]))
+    cov = prior_cov + np.diag(
+        [p.loop_sigma_xy**2, p.loop_sigma_xy**2, math.radians(p.loop_sigma_yaw_deg) ** 2]
+    )
+    if float(e @ np.linalg.solve(cov, e)) > p.mahalanobis:
+        return "mahalanobis"
+    return None
+
+
+def pairwise_consistency(
+    loops: Sequence[Loop], poses: np.ndarray, dist: np.ndarray, params: BackendParams
+) -> np.ndarray:
+    """(H, H) bool: loops ``a`` and ``b`` are consistent when the cycle ``j_a -> i_a`` (loop
+    a), ``i_a -> i_b`` (the graph's estimate), ``i_b -> j_b`` (loop b reversed), ``j_b ->
+    j_a`` (estimate) closes within its covariance (``pcm`` chi2): the loops' covariances
+    plus the chain's over the path between their ends. Pairs more than ``pcm_travel`` m of
+    path apart at either end are taken as consistent (the chain between them is too
+    uncertain to tell)."""
+    h = len(loops)
+    ja = np.array([lp.j for lp in loops], dtype=np.int64)
+    ia = np.array([lp.i for lp in loops], dtype=np.int64)
+    z = np.array([lp.z for lp in loops]).reshape(h, 3)
+    cov = np.array([lp.cov for lp in loops]).reshape(h, 3, 3)
+    ok = np.ones((h, h), dtype=bool)
+    for a in range(h):  # one row at a time: memory O(H)
+        b = np.nonzero(
+            (np.abs(dist[ia] - dist[ia[a]]) <= params.pcm_travel)
+            & (np.abs(dist[ja] - dist[ja[a]]) <= params.pcm_travel)
+        )[0]
+        # pose of j_a in the frame of j_a, walked round the cycle: identity if consistent
+        x = np.broadcast_to(z[a], (b.size, 3))
+        x = pg.oplus(x, pg.between(poses[ia[a]], poses[ia[b]]))
+        x = pg.oplus(x, pg.inverse(z[b]))
+        x = pg.oplus(x, pg.between(poses[ja[b]], poses[ja[a]]))
+        x[:, 2] = pg.wrap(x[:, 2])
+        total = cov[a] + cov[b]
+        total += chain_cov(dist[ia[a]] - dist[ia[b]], params)
+        total += chain_cov(dist[ja[a]] - dist[ja[b]], params)
+        chi2 = np.einsum("ea,ea->e", x, np.linalg.solve(total, x[..., None])[..., 0])
+        ok[a, b] = chi2 <= params.pcm
+    return ok
+
+
+def consistent_set(
+    loops: Sequence[Loop], poses: np.ndarray, dist: np.ndarray, params: BackendParams
+) -> np.ndarray:
+    """(H,) bool: the loops kept: a large pairwise consistent set (greedy maximum clique:
+    by consistency degree, then index), each with a consistent loop within
+    ``group_travel`` m of path (a lone match is not trusted)."""
+    h = len(loops)
+    if h == 0:
+        return np.zeros(0, dtype=bool)
+    ok = pairwise_consistency(loops, poses, dist, params)
+    ok &= ok.T
+    order = np.lexsort((np.arange(h), -ok.sum(axis=1)))
+    keep = np.zeros(h, dtype=bool)
+    for a in order.tolist():
+        if ok[a, keep].all():
+            keep[a] = True
+    ia = np.array([lp.i for lp in loops])
+    near = np.abs(dist[ia][:, None] - dist[ia][None, :]) <= params.group_travel
+    np.fill_diagonal(near, False)
+    grouped = (ok & near & keep[None, :]).any(axis=1)
+    return keep & grouped
+
+
+@dataclass
+class BackendResult:
+    """Corrected (K, 3) keyframe poses, the graph, and what loop detection did."""
+
+    poses: np.ndarray
+    edges: pg.Edges
+    loops: list[Loop]
+    stats: LoopStats
+    n_active: int
+
+
+def optimise_keyframes(
+    poses: np.ndarray,
+    points: Sequence[np.ndarray],
+    sensor_xy: np.ndarray,
+    params: BackendParams,
+    odometry: np.ndarray | None = None,
+) -> BackendResult:
+    """Correct keyframe ``poses`` (K, 3) by loop closure (see the module docstring);
+    ``points[k]`` the (P, 2) vehicle-frame points of keyframe ``k``, ``sensor_xy`` (2,)
+    the lidar origin in the vehicle frame, ``odometry`` (K, 3) dead reckoning at the
+    keyframes (adds odometry edges)."""
+    p = params
+    x = np.asarray(poses, dtype=np.float64).copy()
+    dist = travelled(x)  # path is measured on the filter's poses, fixed over rounds
+    base = sequential_edges(x, points, sensor_xy, p, odometry)
+    stats = LoopStats()
+    loops: list[Loop] = []
+    tested: set[tuple[int, int]] = set()
+    queries = np.unique(np.searchsorted(dist, np.arange(0.0, dist[-1] + 1e-9, p.query_spacing)))
+    queries = queries[queries < x.shape[0]]
+    edges = base
+    for _ in range(p.rounds):
+        submaps = Submaps(x, points, sensor_xy, dist, p)
+        anchors = np.array([q for lp in loops for q in (lp.i, lp.j)], dtype=np.int64)
+        to_anchor = effective_travel(dist, anchors)
+        new = _detect(x, points, dist, to_anchor, queries, submaps, tested, stats, p)
+        if not new:
+            stats.rounds.append(0)
+            break
+        candidates = loops + new
+        keep = consistent_set(candidates, x, dist, p)
+        stats.inconsistent += int((~keep[len(loops) :]).sum())
+        # a loop kept in an earlier round stays unless the new set contradicts it
+        loops = [lp for lp, k in zip(candidates, keep, strict=True) if k]
+        stats.rounds.append(int(keep[len(candidates) - len(new) :].sum()))
+        edges = _with_loops(base, loops)
+        for phi in (*p.dcs_anneal, p.dcs_phi):
+            x = pg.solve(x, edges, phi)
+    stats.accepted = len(loops)
+    if loops:
+        weights = 1.0 / (1.0 + dist / p.anchor_decay)
+        x = anchored(x, np.asarray(poses, dtype=np.float64), weights)
+    w = pg.edge_weights(x, edges, p.dcs_phi)
+    n_active = int((w[edges.robust] > 0.5).sum())
+    return BackendResult(x, edges, loops, stats, n_active)
+
+
+def anchored(corrected: np.ndarray, reference: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """``corrected`` (K, 3) moved rigidly onto ``reference`` (K, 3): weighted least squares
+    over the positions, ``weights`` (K,). The graph holds only its first node, so a small
+    turn early in the chain costs it almost nothing yet swings the far end; the filter's
+    map held the frame over the drive, so its poses fix these three degrees of freedom
+    better, the more so the closer to the start (less drift)."""
+    w = weights / weights.sum()
+    mu_c = w @ corrected[:, :2]
+    mu_r = w @ reference[:, :2]
+    cov = ((reference[:, :2] - mu_r) * w[:, None]).T @ (corrected[:, :2] - mu_c)
+    angle = math.atan2(cov[1, 0] - cov[0, 1], cov[0, 0] + cov[1, 1])
+    c, s = math.cos(angle), math.sin(angle)
+    rot = np.array([[c, -s], [s, c]])
+    out = corrected.copy()
+    out[:, :2] = (corrected[:, :2] - mu_c) @ rot.T + mu_r
+    out[:, 2] = corrected[:, 2] + angle
+    return out
+
+
+def _with_loops(base: pg.Edges, loops: Sequence[Loop]) -> pg.Edges:
+    edges = pg.Edges(base.i, base.j, base.z, base.info, base.kind)
+    if loops:
+        info = np.linalg.inv(np.array([lp.cov for lp in loops]))
+        edges.extend(
+            np.array([lp.j for lp in loops]),
+            np.array([lp.i for lp in loops]),
+            np.array([lp.z for lp in loops]),
+            info,
+            pg.LOOP,
+        )
+    return edges
+
+
+def _detect(
+    x: np.ndarray,
+    points: Sequence[np.ndarray],
+    dist: np.ndarray,
+    to_anchor: np.ndarray,
+    queries: np.ndarray,
+    submaps: Submaps,
+    tested: set[tuple[int, int]],
+    stats: LoopStats,
+    p: BackendParams,
+) -> list[Loop]:
+    """One round of candidates, matching and per-match verification."""
+    new: list[Loop] = []
+    loop_cov_j = np.diag(
+        [p.loop_sigma_xy**2, p.loop_sigma_xy**2, math.radians(p.loop_sigma_yaw_deg) ** 2]
+    )
+    fine_search = Search(
+        p.fine_resolution, p.fine_sigma, p.fine_search, p.fine_search_yaw_deg, p.fine_yaw_step_deg
+    )
+    for i in queries.tolist():
+        if points[i].shape[0] < p.min_points:
+            continue
+        stats.queries += 1
+        # relative uncertainty to every earlier keyframe: along the path, or through
+        # the nearest closed loop when that is shorter
+        travel = np.minimum(dist[i] - dist, to_anchor[i] + to_anchor)
+        s_pos, s_yaw = chain_sigma(travel, p)
+        reach = np.clip(p.gate_sigmas * s_pos, p.min_search_xy, p.search_xy)
+        guess = x[i]
+        for j in loop_candidates(x, i, dist, reach, p):
+            c = submaps.centre(j)
+            if (i, c) in tested:
+                continue
+            tested.add((i, c))
+            stats.candidates += 1
+            fields = submaps.fields(c)
+            cloud = _query_cloud(x, points, dist, i, p)
+            if fields is None or cloud.shape[0] < p.min_points:
+                continue
+            yaw_gate = math.degrees(p.gate_sigmas * float(s_yaw[j]))
+            coarse_search = Search(
+                p.coarse_resolution,
+                p.coarse_sigma,
+                float(reach[j]),
+                min(p.search_yaw_deg, max(2.0, yaw_gate)),
+                p.coarse_yaw_step_deg,
+            )
+            m = match(
+                fields[0],
+                fields[1],
+                coarse_search,
+                fine_search,
+                guess,
+                cloud,
+                p.exclusion,
+                math.radians(p.exclusion_yaw_deg),
+            )
+            stats.matched += 1
+            why = verify_match(m, guess, chain_cov(np.array(travel[j]), p), p)
+            if why is not None:
+                setattr(stats, why, getattr(stats, why) + 1)
+                continue
+            new.append(Loop(j, i, pg.between(x[j], m.pose), loop_cov_j))
+    return new

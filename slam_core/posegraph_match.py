@@ -1,0 +1,255 @@
+"""Scan-to-submap matching for the pose-graph back end, on the engine's own kernels.
+
+A submap is a fresh tiled occupancy grid with a few keyframes' scans ray traced at their
+current poses (``kernels.update_map``, as the engine maps); a query is matched on its
+likelihood field (``likelihood.field_window`` and ``likelihood.correlate_field``, the
+engine's field observation model with one "particle" and no prior): a coarse search over
+a wide window, then a fine one around its best. The coarse score volume also gives the
+second-best peak outside an exclusion zone (the ambiguity of the match); the moments of a
+score volume give a match's covariance (Olson 2009).
+
+Poses (3,) [x, y, yaw] world, m and rad; points (P, 2) in the vehicle frame, m.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from slam_core import kernels, likelihood
+from slam_core.grid import TiledGrid
+from slam_core.posegraph import oplus
+
+
+@dataclass(frozen=True)
+class MapModel:
+    """Log-odds of the submaps (as the run's map: ``RunParams.log_odds_*``)."""
+
+    log_odds_hit: float = float(np.log(4.0))
+    log_odds_free: float = float(np.log(4.0))
+    log_odds_clamp: float = 100.0
+
+
+@dataclass(frozen=True)
+class Search:
+    """One correlative search: +-``xy`` m (whole cells of ``resolution``), +-``yaw_deg``
+    in steps of ``yaw_step_deg``, on a field of width ``sigma`` m."""
+
+    resolution: float
+    sigma: float
+    xy: float
+    yaw_deg: float
+    yaw_step_deg: float
+
+
+@dataclass(frozen=True)
+class Match:
+    """A scan match: ``pose`` (3,) the matched world pose; ``score`` the fine score as a
+    fraction of the points; ``second`` the best coarse score outside the exclusion zone
+    over the best coarse score (1 = ambiguous); ``n_points`` the points used."""
+
+    pose: np.ndarray
+    score: float
+    second: float
+    n_points: int
+
+
+def scan_points(
+    ranges: np.ndarray,
+    directions: np.ndarray,
+    translation: np.ndarray,
+    min_range: float,
+    max_range: float,
+    z_min: float = -np.inf,
+    z_max: float = np.inf,
+) -> list[np.ndarray]:
+    """Each scan's valid returns as (P, 2) vehicle-frame points, as the engine extracts
+    them (``kernels.scan_points_2d``). ranges: (S, B) m; directions: (B, 3) unit vectors in
+    the vehicle frame; translation: (3,) lidar origin in the vehicle frame (m)."""
+    buf = np.zeros((ranges.shape[1], 2))
+    out = []
+    tr = np.asarray(translation, dtype=np.float64)
+    for row in ranges:
+        n = kernels.scan_points_2d(row, directions, tr, min_range, max_range, z_min, z_max, buf)
+        out.append(buf[:n].copy())
+    return out
+
+
+def build_grid(
+    poses: np.ndarray,
+    points: Sequence[np.ndarray],
+    sensor_xy: np.ndarray,
+    resolution: float,
+    nodes: Sequence[int] | np.ndarray | None = None,
+    model: MapModel | None = None,
+    tile_size: int = 64,
+) -> TiledGrid:
+    """A fresh occupancy grid with the scans ``points[k]`` of ``nodes`` (default all) ray
+    traced from ``poses[k]`` (N, 3); ``sensor_xy`` (2,) the lidar origin in the vehicle
+    frame. Also the final map of a corrected trajectory."""
+    m = model or MapModel()
+    grid = TiledGrid(resolution, tile_size)
+    sxy = np.ascontiguousarray(np.asarray(sensor_xy, dtype=np.float64)[:2])
+    for k in range(len(points)) if nodes is None else nodes:
+        pts = points[k]
+        if pts.shape[0] == 0:
+            continue
+        pose = np.ascontiguousarray(poses[k], dtype=np.float64)
+        reach = float(np.sqrt((pts**2).sum(axis=1).max())) + 1.0
+        grid.reserve(pose[0] - reach, pose[1] - reach, pose[0] + reach, pose[1] + reach)
+        kernels.update_map(
+            pose,
+            np.ascontiguousarray(pts),
+            sxy,
+            grid.resolution,
+            grid.shift,
+            grid.table,
+            grid.ty0,
+            grid.tx0,
+            grid.pool,
+            grid.n_tiles_arr,
+            m.log_odds_hit,
+            m.log_odds_free,
+            m.log_odds_clamp,
+        )
+    return grid
+
+
+def field_of(grid: TiledGrid, sigma: float, pad: int) -> likelihood.FieldWindow:
+    """The likelihood field over the grid's tiles plus ``pad`` cells around them."""
+    rows, cols = np.nonzero(grid.table >= 0)
+    ts = grid.tile_size
+    bounds = (
+        int((grid.tx0 + cols.min()) * ts) - pad,
+        int((grid.ty0 + rows.min()) * ts) - pad,
+        int((grid.tx0 + cols.max() + 1) * ts) + pad,
+        int((grid.ty0 + rows.max() + 1) * ts) + pad,
+    )
+    return likelihood.field_window(
+        (grid.shift, grid.table, grid.ty0, grid.tx0, grid.pool), bounds, grid.resolution, sigma
+    )
+
+
+def yaw_table(half_deg: float, step_deg: float) -> np.ndarray:
+    """Yaw offsets (rad), 0 first, then +-step, +-2 step ... up to +-half."""
+    m = int(round(half_deg / step_deg))
+    vals = [0.0]
+    for q in range(1, m + 1):
+        vals += [q * step_deg, -q * step_deg]
+    return np.deg2rad(np.array(vals))
+
+
+def correlate(
+    window: likelihood.FieldWindow,
+    search: Search,
+    guess: np.ndarray,
+    points: np.ndarray,
+) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
+    """Correlative match of ``points`` from ``guess`` on ``window`` (a field of
+    ``search.resolution`` cells padded by the search's half width plus 3 cells). Returns the
+    refined pose, its score (sum of field values over the points), the (Y, W, W) score
+    volume (rows: y offset, columns: x offset) and the (Y,) yaw offsets (rad)."""
+    res = search.resolution
+    k = max(1, int(np.ceil(search.xy / res)))
+    yaw = yaw_table(search.yaw_deg, search.yaw_step_deg)
+    width = 2 * k + 1
+    particle = np.asarray(guess, dtype=np.float64).reshape(1, 3).copy()
+    scores = np.zeros((1, yaw.shape[0], width, width))
+    best_score = np.zeros(1)
+    best_offset = np.zeros((1, 3), dtype=np.int64)
+    refined = np.zeros((1, 3))
+    likelihood.correlate_field(
+        particle,
+        np.ascontiguousarray(points, dtype=np.float64),
+        np.ones(points.shape[0], dtype=np.int32),
+        yaw,
+        likelihood.yaw_neighbours(yaw),
+        k,
+        res,
+        window.field,
+        window.ix0,
+        window.iy0,
+        np.zeros((yaw.shape[0], width, width)),
+        np.zeros((0, yaw.shape[0])),
+        scores,
+        best_score,
+        best_offset,
+        refined,
+    )
+    return particle[0] + refined[0], float(best_score[0]), scores[0], yaw
+
+
+def second_best(
+    volume: np.ndarray, yaw: np.ndarray, resolution: float, excl: float, excl_yaw: float
+) -> float:
+    """Best score of ``volume`` (Y, W, W) farther than ``excl`` m (in x or y) or
+    ``excl_yaw`` rad from its maximum (-inf if nothing is that far)."""
+    j, a, b = np.unravel_index(int(np.argmax(volume)), volume.shape)
+    width = volume.shape[1]
+    ex = int(np.ceil(excl / resolution))
+    rows = np.abs(np.arange(width) - a) <= ex
+    cols = np.abs(np.arange(width) - b) <= ex
+    near_yaw = np.abs(yaw - yaw[j]) <= excl_yaw
+    keep = np.ones(volume.shape, dtype=bool)
+    keep[np.ix_(near_yaw, rows, cols)] = False
+    return float(volume[keep].max()) if keep.any() else -np.inf
+
+
+def match_covariance(
+    volume: np.ndarray, yaw: np.ndarray, resolution: float, temperature: float
+) -> np.ndarray:
+    """(3, 3) covariance of a match's offset [dx, dy, dyaw] (world frame, m and rad): the
+    moments of ``exp((score - best) / temperature)`` over the score volume (Y, W, W). A
+    flat direction (a corridor) gets a large variance, bounded by the search window."""
+    k = (volume.shape[1] - 1) // 2
+    offs = (np.arange(volume.shape[1]) - k) * resolution
+    w = np.exp((volume - volume.max()) / temperature)
+    w /= w.sum()
+    grid_yaw, grid_y, grid_x = np.meshgrid(yaw, offs, offs, indexing="ij")
+    o = np.stack([grid_x.ravel(), grid_y.ravel(), grid_yaw.ravel()], 1)
+    wf = w.ravel()
+    mu = wf @ o
+    d = o - mu
+    return (d * wf[:, None]).T @ d
+
+
+def local_cloud(
+    poses: np.ndarray, points: Sequence[np.ndarray], nodes: Sequence[int], centre: int, cell: float
+) -> np.ndarray:
+    """The points of ``nodes`` in the frame of node ``centre``, one point per ``cell`` m
+    cell (the first in node order): a query richer than one scan, of bounded size."""
+    clouds = []
+    for q in nodes:
+        if points[q].shape[0]:
+            world = oplus(poses[q], np.column_stack([points[q], np.zeros(points[q].shape[0])]))
+            clouds.append(world[:, :2])
+    if not clouds:
+        return np.zeros((0, 2))
+    world = np.concatenate(clouds)
+    c, s = np.cos(poses[centre, 2]), np.sin(poses[centre, 2])
+    d = world - poses[centre, :2]
+    local = np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]])
+    keys = np.floor(local / cell).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    return np.ascontiguousarray(local[np.sort(first)])
+
+
+def match(
+    coarse: likelihood.FieldWindow,
+    fine: likelihood.FieldWindow,
+    coarse_search: Search,
+    fine_search: Search,
+    guess: np.ndarray,
+    points: np.ndarray,
+    exclusion: float,
+    exclusion_yaw: float,
+) -> Match:
+    """Coarse wide search on ``coarse`` then a fine one on ``fine`` around its best."""
+    n = points.shape[0]
+    pose_c, best_c, vol, yaw = correlate(coarse, coarse_search, guess, points)
+    second = second_best(vol, yaw, coarse_search.resolution, exclusion, exclusion_yaw)
+    pose_f, best_f, _, _ = correlate(fine, fine_search, pose_c, points)
+    ratio = second / best_c if best_c > 0 else 1.0
+    return Match(pose_f, best_f / max(n, 1), float(ratio), n)
