@@ -187,7 +187,17 @@ def solve(
     lm = gtsam.LevenbergMarquardtParams()
     lm.setMaxIterations(iterations)
     lm.setRelativeErrorTol(relative_tolerance)
-    result = gtsam.LevenbergMarquardtOptimizer(graph, initial, lm).optimize()
+    # One LM iteration per call, not optimize(): a call into GTSAM holds the GIL, and a
+    # worker's lock heartbeat (a thread) must get to run during a long solve.
+    optimizer = gtsam.LevenbergMarquardtOptimizer(graph, initial, lm)
+    error = optimizer.error()
+    for _ in range(iterations):
+        optimizer.iterate()
+        new_error = optimizer.error()
+        if gtsam.checkConvergence(lm, error, new_error):
+            break
+        error = new_error
+    result = optimizer.values()
     out = np.asarray(gtsam.utilities.extractPose2(result), dtype=np.float64).reshape(n, 3)
     # keep each yaw on the branch of its start, so trajectories stay continuous
     out[:, 2] = x0[:, 2] + wrap(out[:, 2] - x0[:, 2])

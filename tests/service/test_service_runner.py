@@ -277,16 +277,16 @@ def test_loop_closure_job_in_chunks_matches_run_slam(ctx: WorkerContext, tmp_pat
         "resolution": 0.05, "min_range": 0.1, "max_range": 40.0, "update_distance": 0.0,
         "update_yaw": 0.0, "yaw_offsets": 10, "yaw_step_deg": 0.3, "yaw_sigma_deg": 2.0,
         "offset_sigma": 0.15, "correlation": "field", "field_sigma": 0.2, "loop_closure": True,
-        "max_scans": 250,
         "particles": 30, "frame_every": 0,
     }  # fmt: skip
     data = ctx.storage.dataset_data("ds_carmen")
     data.mkdir(parents=True)
     shutil.copy(log, data / log.name)
-    job = ctx.jobs.create(owner="tester", dataset_id="ds_carmen", params=params, chunk_scans=70)
+    # the whole log (440 scans): its first loops come after about 250 scans
+    job = ctx.jobs.create(owner="tester", dataset_id="ds_carmen", params=params, chunk_scans=110)
     final = _run_all(ctx, job["id"])
     assert final["state"] == "succeeded", final
-    # four slam chunks of 70 scans: steps 1-3 are sent (step 0 is this test's call)
+    # four slam chunks of 110 scans: steps 1-3 are sent (step 0 is this test's call)
     assert [s for s, _, _ in _sent(ctx)].count("slam") == 3
     reference = tmp_path / "reference"
     summary = run_slam(log, reference, RunParams(**params), progress=False)
