@@ -9,11 +9,12 @@ keyframes (``keyframes``: every ``keyframe_distance`` m, ``keyframe_yaw`` rad or
    matching each keyframe's scan to the one before, ``seq_refine``) and the odometry's
    step, each with its covariance;
 2. proposes loop candidates from the pose uncertainty: the relative uncertainty of two
-   keyframes is that of a random walk in position and heading along the travelled path
-   between them (``chain_sigma``), or, once loops are closed, along the shorter way
-   through the nearest closed loop; a keyframe ``j`` far back along the path is a
-   candidate of query keyframe ``i`` when their estimated poses are within
-   ``gate_sigmas`` of that uncertainty (at most ``search_xy``);
+   keyframes is that of a random walk in position (and in heading, bounded: the filter's
+   map holds its heading) along the travelled path between them (``chain_sigma``), or,
+   once loops are closed, along the shorter way through the nearest closed loop; a
+   keyframe ``j`` far back along the path is a candidate of query keyframe ``i`` when
+   their estimated poses are within ``gate_sigmas`` of that uncertainty (at most
+   ``search_xy``);
 3. matches the local cloud of ``i`` (the scans of the keyframes within ``query_half`` m of
    path, in ``i``'s frame) against a submap of the keyframes within ``submap_half`` m of
    path around ``j``: coarse correlative search over the whole gate, then fine
@@ -30,7 +31,9 @@ keyframes (``keyframes``: every ``keyframe_distance`` m, ``keyframe_yaw`` rad or
    is dropped;
 5. solves the graph with GTSAM (``slam_core.posegraph.solve``; loop edges robust, their
    DCS kernel annealed from ``dcs_anneal`` to ``dcs_phi``) and repeats from 2 for a few
-   ``rounds``: after a solve, candidates that were out of reach come within it.
+   ``rounds``: after a solve, candidates that were out of reach come within it;
+6. moves the result rigidly onto the filter's poses (``anchored``): the graph holds only
+   its first node, the filter's map held the frame over the whole drive.
 
 Poses (K, 3) [x, y, yaw] world, m and rad; scan points (P, 2) vehicle frame, m.
 Deterministic: no randomness; ties are broken by index.
