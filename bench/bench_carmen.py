@@ -33,29 +33,15 @@ from slam_core.io.carmen import read_carmen
 from slam_core.io.convert import LIDAR_HEIGHT_M, odometry_path
 from slam_core.metrics import trajectory_error
 from slam_core.odometry import DriftModel
+from slam_core.profiles import resolve as resolve_profile
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "carmen"
 DRIFT = DriftModel(scale_error=0.02, yaw_bias=0.002, distance_noise=0.02, yaw_noise=0.002)
 
-# Indoor laser logs: 5 cm cells, near returns kept, the 80 m "no return" already removed.
-# Scans are ~1 m and up to ~40 deg apart, so the yaw search is wider than the car's
-# default and its prior looser; the likelihood field is narrower (walls are sharp at 5 cm);
-# the pose-graph back end closes the loops the filter's single map cannot (bench/RESULTS.md).
-PARAMS: dict[str, Any] = {
-    "particles": 100,
-    "resolution": 0.05,
-    "min_range": 0.1,
-    "max_range": 40.0,
-    "update_distance": 0.0,
-    "update_yaw": 0.0,
-    "yaw_offsets": 10,
-    "yaw_step_deg": 0.3,
-    "yaw_sigma_deg": 2.0,
-    "offset_sigma": 0.15,
-    "correlation": "field",
-    "field_sigma": 0.2,
-    "loop_closure": True,
-}
+# No settings of its own: the run takes the profile chosen from the log (slam_core.profiles:
+# 'indoor' for these walking-speed laser logs), as `slam run LOG --out R` does; --params adds
+# overrides on top.
+PARAMS: dict[str, Any] = {}
 
 
 def run_log(name: str, seed: int, params: dict[str, Any]) -> dict[str, Any]:
@@ -70,7 +56,7 @@ def run_log(name: str, seed: int, params: dict[str, Any]) -> dict[str, Any]:
         lidar_extrinsic=Extrinsic(np.eye(3), np.array([log.laser_offset_x, 0.0, LIDAR_HEIGHT_M])),
         odometry=odometry,
     )
-    run_params = RunParams(**{**params, "seed": seed})
+    run_params, choice = resolve_profile(RunParams.parse({**params, "seed": seed}), inputs)
     engine = SlamEngine(inputs, run_params)
     began = time.perf_counter()
     engine.run()
@@ -86,6 +72,7 @@ def run_log(name: str, seed: int, params: dict[str, Any]) -> dict[str, Any]:
     return {
         "log": name,
         "seed": seed,
+        "profile": choice.name,
         "scans": int(log.scan_t.shape[0]),
         "seconds": round(seconds, 2),
         "backend_seconds": round(backend_seconds, 2),
