@@ -112,9 +112,10 @@ def start_worker(
         worker.stop()
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def shared_worker(service_env: dict[str, str], service_root: Path) -> Iterator[Worker]:
-    """One worker for the tests that just need jobs to run."""
+    """One worker for a module's tests that just need jobs to run; stopped at the module's
+    end, so a later module that starts its own workers (or none) meets no stray one."""
     worker = Worker("shared", service_env, service_root).start()
     yield worker
     worker.stop()

@@ -106,7 +106,8 @@ def test_job_record_keeps_every_effective_parameter(
     finished_job: tuple[dict[str, Any], Receiver],
 ) -> None:
     job, _ = finished_job
-    assert job["params"] == RunParams(**PARAMS).model_dump(mode="json")
+    # the profile 'auto' picked at ingest (a generated car drive) is applied and named
+    assert job["params"] == RunParams(**PARAMS, profile="car").model_dump(mode="json")
     assert job["params"]["texture"]["resolution"] == 0.1  # a default, not set by the client
 
 
