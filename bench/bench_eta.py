@@ -22,14 +22,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "service"
 
 from svc_harness import RedisServer  # noqa: E402
 
-from service.ingest import _facts  # noqa: E402
+from service.ingest import validate_dataset  # noqa: E402
 from service.jobs_store import JobStore, redis_client  # noqa: E402
 from service.params import effective_params, stage_weights  # noqa: E402
 from service.queue import TaskQueue  # noqa: E402
 from service.settings import Settings  # noqa: E402
 from service.storage import Storage  # noqa: E402
 from slam_core.config import RunParams  # noqa: E402
-from slam_core.io.dataset import dataset_facts, open_dataset  # noqa: E402
 from worker.runner import WorkerContext, advance_job  # noqa: E402
 
 
@@ -71,25 +70,27 @@ def main() -> None:
         queue = LocalQueue()
         ctx = WorkerContext(settings, storage, JobStore(redis_client(settings.redis_url)), queue)
         shutil.copytree(drive, storage.dataset_data("ds_bench"))
-        facts = _facts(dataset_facts(open_dataset(drive)))
-        params = RunParams()
+        facts = validate_dataset(str(drive))  # what ingest records, the profile included
+        effective = effective_params(RunParams(), facts)
         job = ctx.jobs.create(
-            owner="bench", dataset_id="ds_bench", params=effective_params(params),
-            chunk_scans=args.chunk_scans, stage_weights=stage_weights(params, facts),
+            owner="bench", dataset_id="ds_bench", params=effective, chunk_scans=args.chunk_scans,
+            stage_weights=stage_weights(RunParams.model_validate(effective), facts),
         )  # fmt: skip
         print(f"scans {facts['scans']}, stereo pairs {facts['images']}, "
               f"stage weights {job['stage_weights']}", flush=True)  # fmt: skip
         t0 = time.perf_counter()
         marks: list[tuple[float, dict[str, Any]]] = []
-        step = 0
-        while True:
-            outcome = advance_job(ctx, job["id"], step)
+        queue.sent.append(("slam", job["id"], 0))
+        done = 0  # every step sent is run in the order sent (a fan-out sends several at once)
+        while done < len(queue.sent):
+            stage, _, step = queue.sent[done]
+            done += 1
+            advance_job(ctx, job["id"], step, expected_stage=stage)
             record = ctx.jobs.get(job["id"])
             assert record is not None
             marks.append((time.perf_counter() - t0, record))
-            if outcome != "advanced":
+            if record["state"] != "running":
                 break
-            step = queue.sent[-1][2]
         total = time.perf_counter() - t0
         assert record["state"] == "succeeded", record
         print(f"job took {total:.1f} s: " + ", ".join(
