@@ -16,7 +16,7 @@ from collections.abc import AsyncIterator
 from typing import Annotated, Any
 
 import redis
-from fastapi import APIRouter, Depends, HTTPException, status
+from fastapi import APIRouter, Depends
 from fastapi import Path as PathParam
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 from starlette.concurrency import run_in_threadpool
@@ -24,6 +24,7 @@ from starlette.concurrency import run_in_threadpool
 from service.deps import CurrentOwner, JobStoreDep
 from service.jobs_store import TERMINAL_STATES
 from service.models import ID_PATTERN, JobPublic
+from service.routes.jobs import owned
 
 POLL_INTERVAL_S = 0.5
 STREAM_MAX_S = 60.0
@@ -36,10 +37,7 @@ JobId = Annotated[str, PathParam(pattern=ID_PATTERN, description="A job id.")]
 
 def owned_job(job_id: JobId, owner: CurrentOwner, jobs: JobStoreDep) -> dict[str, Any]:
     """The job, checked before the stream starts (afterwards no status can be sent)."""
-    job = jobs.get(job_id)
-    if job is None or job.get("owner") != owner:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no job {job_id}")
-    return job
+    return owned(jobs, job_id, owner)
 
 
 @router.get(

@@ -50,7 +50,8 @@ def _public(job: dict[str, Any]) -> JobPublic:
     return JobPublic.model_validate(job)
 
 
-def _owned(jobs: JobStore, job_id: str, owner: str) -> dict[str, Any]:
+def owned(jobs: JobStore, job_id: str, owner: str) -> dict[str, Any]:
+    """The job's record if ``owner`` has it, else 404 (another key's job does not exist)."""
     job = jobs.get(job_id)
     if job is None or job.get("owner") != owner:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no job {job_id}")
@@ -118,7 +119,7 @@ def list_jobs(
 
 @router.get("/{job_id}", response_model=JobPublic, responses=_ERRORS, summary="A job's status")
 def get_job(job_id: JobId, owner: CurrentOwner, jobs: JobStoreDep) -> JobPublic:
-    return _public(_owned(jobs, job_id, owner))
+    return _public(owned(jobs, job_id, owner))
 
 
 @router.post(
@@ -131,7 +132,7 @@ def get_job(job_id: JobId, owner: CurrentOwner, jobs: JobStoreDep) -> JobPublic:
 def cancel_job(
     job_id: JobId, owner: CurrentOwner, settings: SettingsDep, jobs: JobStoreDep, queue: QueueDep
 ) -> JobPublic:
-    job = _owned(jobs, job_id, owner)
+    job = owned(jobs, job_id, owner)
     if job["state"] in TERMINAL_STATES:
         raise HTTPException(status.HTTP_409_CONFLICT, f"job {job_id} already {job['state']}")
     jobs.update(job_id, cancel_requested=True)
@@ -148,7 +149,7 @@ def cancel_job(
                     queue.send_webhook(job_id)
         finally:
             jobs.release_lock(job_id, token)
-    return _public(_owned(jobs, job_id, owner))
+    return _public(owned(jobs, job_id, owner))
 
 
 @router.delete(
@@ -160,7 +161,7 @@ def cancel_job(
 def delete_job(
     job_id: JobId, owner: CurrentOwner, jobs: JobStoreDep, storage: StorageDep
 ) -> Response:
-    job = _owned(jobs, job_id, owner)
+    job = owned(jobs, job_id, owner)
     if job["state"] in ACTIVE_STATES:
         raise HTTPException(
             status.HTTP_409_CONFLICT,
@@ -178,7 +179,7 @@ def delete_job(
     summary="Artefacts of a job (empty until it has succeeded)",
 )
 def list_artifacts(job_id: JobId, owner: CurrentOwner, jobs: JobStoreDep) -> ArtifactList:
-    job = _owned(jobs, job_id, owner)
+    job = owned(jobs, job_id, owner)
     data = [ArtifactPublic.model_validate(a) for a in job.get("artifacts") or []]
     return ArtifactList(data=data, count=len(data))
 
@@ -195,7 +196,7 @@ def list_artifacts(job_id: JobId, owner: CurrentOwner, jobs: JobStoreDep) -> Art
 def get_artifacts_zip(
     job_id: JobId, owner: CurrentOwner, jobs: JobStoreDep, storage: StorageDep
 ) -> StreamingResponse:
-    job = _owned(jobs, job_id, owner)
+    job = owned(jobs, job_id, owner)
     names = [a["name"] for a in job.get("artifacts") or []]
     paths = [storage.artifact_path(job_id, n) for n in names]
     if not names or not all(p.is_file() for p in paths):
@@ -220,7 +221,7 @@ def get_job_log(
     skip: Annotated[int, Query(ge=0, description="Leave out the first `skip` entries.")] = 0,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
 ) -> JobLog:
-    _owned(jobs, job_id, owner)
+    owned(jobs, job_id, owner)
     entries = jobs.chunk_log(job_id, skip, skip + limit - 1)
     data = [JobLogEntry.model_validate(e) for e in entries]
     return JobLog(data=data, count=jobs.chunk_log_length(job_id))
@@ -262,7 +263,7 @@ def get_artifact(
             status.HTTP_400_BAD_REQUEST,
             f"invalid artifact name {name!r}: a plain file name, without '/', '\\' or '..'",
         )
-    job = _owned(jobs, job_id, owner)
+    job = owned(jobs, job_id, owner)
     entry = next((a for a in job.get("artifacts") or [] if a["name"] == name), None)
     path = storage.artifact_path(job_id, name)
     if entry is None or not path.is_file():
@@ -279,7 +280,7 @@ def get_artifact(
 def get_preview(
     job_id: JobId, owner: CurrentOwner, jobs: JobStoreDep, storage: StorageDep
 ) -> FileResponse:
-    _owned(jobs, job_id, owner)
+    owned(jobs, job_id, owner)
     path = storage.preview_path(job_id)
     if not path.is_file():
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"job {job_id} has no preview yet")
