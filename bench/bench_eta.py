@@ -24,7 +24,7 @@ from svc_harness import RedisServer  # noqa: E402
 
 from service.ingest import validate_dataset  # noqa: E402
 from service.jobs_store import JobStore, redis_client  # noqa: E402
-from service.params import effective_params, stage_weights  # noqa: E402
+from service.params import effective_params, expected_updates, stage_weights  # noqa: E402
 from service.queue import TaskQueue  # noqa: E402
 from service.settings import Settings  # noqa: E402
 from service.storage import Storage  # noqa: E402
@@ -76,8 +76,11 @@ def main() -> None:
             owner="bench", dataset_id="ds_bench", params=effective, chunk_scans=args.chunk_scans,
             stage_weights=stage_weights(RunParams.model_validate(effective), facts),
         )  # fmt: skip
-        print(f"scans {facts['scans']}, stereo pairs {facts['images']}, "
-              f"stage weights {job['stage_weights']}", flush=True)  # fmt: skip
+        run = RunParams.model_validate(effective)
+        print(f"scans {facts['scans']}, expected updates "
+              f"{expected_updates(run, facts, run.processed_scans(facts['scans']))}, "
+              f"stereo pairs {facts['images']}, stage weights {job['stage_weights']}",
+              flush=True)  # fmt: skip
         t0 = time.perf_counter()
         marks: list[tuple[float, dict[str, Any]]] = []
         queue.sent.append(("slam", job["id"], 0))

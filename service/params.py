@@ -12,17 +12,19 @@ from typing import Any
 from slam_core.config import RunParams
 from slam_core.profiles import apply_profile
 
-# Expected seconds per unit of work, from bench/bench_eta.py (90 s stereo drive: 9000
-# scans, 90 pairs, 19 frames; four runs on 2026-12-15 at load average 20-27 on 2 cores,
-# bench/RESULTS.md): seconds per pair over seconds per scan 538, 180, 512, 249 (idle, from
-# bench_products.py: 462), render over texture 0.26, 0.13, 0.16, 0.10. The ETA scales them
-# by the speed the job shows, so only their ratios matter; these are the medians. Render
-# grows with the texture (its files, the overlay, the points) and the frames (the video).
-SECONDS_PER_SCAN_PER_100_PARTICLES = 5.6e-3
-SECONDS_PER_PAIR = 2.1
-SECONDS_RENDER_BASE = 3.0
-SECONDS_RENDER_PER_FRAME = 0.5
-SECONDS_RENDER_PER_PAIR = 0.2
+# Expected seconds per unit of work, from bench/bench_eta.py on two stereo drives of
+# different lidar rates (bench/RESULTS.md, "Session 4: job ETA"). The ETA scales them by
+# the speed the job shows, so only their ratios matter. The filter costs a little on
+# every scan (prediction, frames) and much more on the scans it updates on (the
+# correlation search and the map update): a 20 Hz drive at 10 m/s updates on most scans,
+# a 100 Hz one on few. Render grows with the texture (its files, the overlay, the points)
+# and the frames (the video).
+SECONDS_PER_SCAN_PER_100_PARTICLES = 1.04e-3
+SECONDS_PER_UPDATE_PER_100_PARTICLES = 8.85e-3
+SECONDS_PER_PAIR = 0.17
+SECONDS_RENDER_BASE = 0.5
+SECONDS_RENDER_PER_FRAME = 0.02
+SECONDS_RENDER_PER_PAIR = 0.04
 
 
 def effective_params(params: RunParams, facts: dict[str, Any]) -> dict[str, Any]:
@@ -50,7 +52,11 @@ def stage_weights(params: RunParams, facts: dict[str, Any]) -> dict[str, float]:
     pairs = int(facts.get("images", 0)) if params.texture.enabled else 0
     pairs = -(-pairs // params.texture.image_stride)
     frames = scans // params.frame_every + 1 if params.frame_every > 0 else 0
-    slam = scans * SECONDS_PER_SCAN_PER_100_PARTICLES * max(params.particles, 10) / 100.0
+    updates = expected_updates(params, facts, scans)
+    per_100 = (
+        scans * SECONDS_PER_SCAN_PER_100_PARTICLES + updates * SECONDS_PER_UPDATE_PER_100_PARTICLES
+    )
+    slam = per_100 * max(params.particles, 10) / 100.0
     return {
         "slam": round(slam, 3),
         "texture": round(pairs * SECONDS_PER_PAIR, 3),
@@ -61,3 +67,15 @@ def stage_weights(params: RunParams, facts: dict[str, Any]) -> dict[str, float]:
             3,
         ),
     }
+
+
+def expected_updates(params: RunParams, facts: dict[str, Any], scans: int) -> int:
+    """How many of ``scans`` the filter is expected to update on: every one without an
+    update spacing, else one per ``update_distance`` of the travel between scans the
+    dataset's facts record (all of them when the facts do not say)."""
+    if params.update_distance <= 0.0:
+        return scans
+    travel = ((facts.get("profile") or {}).get("facts") or {}).get("travel_per_scan_m")
+    if travel is None:
+        return scans
+    return round(scans * min(1.0, float(travel) / params.update_distance))

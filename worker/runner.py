@@ -39,7 +39,7 @@ from typing import Any, TypeVar
 
 import redis
 
-from service.eta import eta_all_stages, stage_accounts
+from service.eta import eta_all_stages, fan_out_accounts, stage_accounts
 from service.jobs_store import (
     TERMINAL_STATES,
     JobState,
@@ -289,6 +289,10 @@ def _advance_locked(
         if parts:
             jobs.clear_parts(job_id)  # a planner rerun after a kill starts from none done
             fields["fan_out_at"] = time.time()
+            # what the fanned-out stage had spent before (the parts' wall time adds to it)
+            fields["fan_out_base_s"] = float(
+                fields["stage_seconds"].get(_next_stage(stages, stage), 0.0)
+            )
     if next_stage == "":
         fields.update(
             state=JobState.succeeded.value,
@@ -387,7 +391,12 @@ def _part_locked(
         fraction = n_done / int(job["parts_total"])
         jobs.raise_counter(job_id, "parts_done", n_done)
         jobs.raise_counter(job_id, "progress", overall_progress(job["stages"], stage, fraction))
-        jobs.update(job_id)  # touched: the stall sweeper sees the stage moving
+        # The stage's accounts and the ETA move with every part (also what touches the
+        # record, so the stall sweeper sees the stage moving). Parts finishing at once may
+        # write in either order; the join writes the final figures under the job lock.
+        wall = time.time() - float(job.get("fan_out_at") or time.time())
+        accounts = fan_out_accounts(job, stage, wall, fraction)
+        jobs.update(job_id, **accounts, eta_s=eta_all_stages({**job, **accounts}))
     latest = jobs.get(job_id)
     if latest is None:
         storage.remove(storage.job_dir(job_id))
@@ -428,7 +437,7 @@ def _join(ctx: WorkerContext, job_id: str) -> str | None:
             "stage": next_stage or stage,
             "parts_done": int(job["parts_total"]),
             "timings_s": _add_timings(job, {f"{stage}_wall": wall}),
-            **stage_accounts(job, stage, wall, 1.0),
+            **fan_out_accounts(job, stage, wall, 1.0),
         }
         if next_stage == "":
             fields.update(state=JobState.succeeded.value, progress=100.0, finished_at=now_iso())

@@ -7,8 +7,9 @@ The last chunk also computes the run's final result once (``backend.final_result
 filter's, or the pose-graph back end's) and stores it (``final.npz``): the later stages
 read it and never rerun the back end.
 ``texture``: fanned out. ``texture_plan`` splits the pairs along the final trajectory into
-parts of ``settings.texture_part_pairs`` and decides rectification once; each ``texture_part``
-writes its part's colour sums and counts to its own checkpoint.
+parts of at most ``settings.texture_part_pairs``, as even as can be, and decides
+rectification once; each ``texture_part`` writes its part's colour sums and counts to its
+own checkpoint.
 ``render``: the parts merged in their order, then the artefacts (``products.finish_run``,
 the same function ``slam run`` uses), the frames zipped.
 """
@@ -268,21 +269,29 @@ def _planned_builder(ctx: WorkerContext, job: dict[str, Any]) -> TextureBuilder 
 
 
 def texture_part(ctx: WorkerContext, job: dict[str, Any], part: int) -> StepResult:
-    """Texture pairs [part * K, (part + 1) * K) (K from the plan, so the same for every
-    part of a job whatever the workers' settings) into the part's own checkpoint. A part whose
+    """Part ``part`` of the job's pairs, split into ``parts_total`` parts as even as can be
+    (planned once, so the same for every part whatever the workers' settings), into the
+    part's own checkpoint. A part whose
     checkpoint exists (killed after writing it) is not run again."""
     path = _part_path(ctx, job, part)
     if not path.is_file():
         builder = _planned_builder(ctx, job)
         state: dict[str, np.ndarray] = {}
         if builder is not None and builder.total > 0:
-            size = int(json.loads(_plan_path(ctx, job).read_text())["part_pairs"])
-            builder.done = part * size
-            builder.run(size)
+            first, count = _pair_range(builder.total, int(job["parts_total"]), part)
+            builder.done = first
+            builder.run(count)
             state = builder.state_dict()
         with ctx.storage.atomic_file(path) as tmp, tmp.open("wb") as fh:
             np.savez(fh, **state)  # type: ignore[arg-type]  # numpy stub: kwds
     return StepResult(stage_done=False)
+
+
+def _pair_range(pairs: int, parts: int, part: int) -> tuple[int, int]:
+    """The first pair and the number of pairs of ``part``: the parts differ by at most one
+    pair, so each is the same share of the stage (what its progress and ETA count)."""
+    first = part * pairs // parts
+    return first, (part + 1) * pairs // parts - first
 
 
 def _merged_texture(ctx: WorkerContext, job: dict[str, Any]) -> TextureBuilder | None:

@@ -6,8 +6,8 @@ from typing import Any
 
 import pytest
 
-from service.eta import eta_all_stages, stage_accounts
-from service.params import effective_params, stage_weights
+from service.eta import eta_all_stages, fan_out_accounts, stage_accounts
+from service.params import effective_params, expected_updates, stage_weights
 from slam_core.config import RunParams
 
 STAGES = ["slam", "texture", "render"]
@@ -70,3 +70,40 @@ def test_effective_params_and_stage_weights_follow_the_facts() -> None:
     assert weights["slam"] == no_images["slam"] > 0  # 1000 scans (max_scans) at 50 particles
     assert weights["texture"] > 0 == no_images["texture"]
     assert weights["render"] > no_images["render"]
+
+
+def test_fan_out_accounts_are_set_not_added() -> None:
+    """Parts finishing on several workers each write the stage's whole figure (what it had
+    before the fan-out plus the wall time since), so none is counted twice."""
+    job: dict[str, Any] = {"stage_seconds": {"slam": 4.0, "texture": 1.0}, "fan_out_base_s": 1.0}
+    for wall, fraction in ((2.0, 0.25), (3.0, 0.5), (3.0, 0.5)):
+        job.update(fan_out_accounts(job, "texture", wall, fraction))
+    assert job["stage_seconds"] == {"slam": 4.0, "texture": 4.0}
+    assert job["stage_progress"] == {"texture": 0.5}
+
+
+def test_stages_before_the_current_one_count_as_done() -> None:
+    """A late part's write after its stage was joined cannot make the ETA count that
+    stage again."""
+    weights = {"slam": 10.0, "texture": 60.0, "render": 5.0}
+    stale = _record(weights, {"slam": 1.0, "texture": 0.9}, {"slam": 10.0, "texture": 60.0})
+    assert eta_all_stages({**stale, "stage": "render"}) == pytest.approx(5.0, abs=0.1)
+    assert eta_all_stages({**stale, "stage": "texture"}) > 5.0
+
+
+def test_expected_updates_follow_the_travel_between_scans() -> None:
+    params = RunParams()  # an update every 0.5 m
+    facts = {"profile": {"facts": {"travel_per_scan_m": 0.1}}}
+    assert expected_updates(params, facts, 1000) == 200
+    assert (
+        expected_updates(params, {"profile": {"facts": {"travel_per_scan_m": 2.0}}}, 1000) == 1000
+    )
+    assert expected_updates(params, {}, 1000) == 1000  # unknown travel: every scan
+    assert expected_updates(RunParams(update_distance=0.0), facts, 1000) == 1000
+    # a 20 Hz drive (most scans updated) weighs more than a 100 Hz one of the same scans
+    assert (
+        stage_weights(params, {"scans": 1000, "profile": {"facts": {"travel_per_scan_m": 0.5}}})[
+            "slam"
+        ]
+        > stage_weights(params, {"scans": 1000, **facts})["slam"]
+    )

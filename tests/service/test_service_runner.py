@@ -232,7 +232,11 @@ def test_texture_parts_fan_out_and_merge_to_the_bytes_of_run_slam(
     ctx.settings.texture_part_pairs = 8
     params = {"particles": 20, "seed": 3, "frame_every": 400}
     shutil.copytree(stereo_drive, ctx.storage.dataset_data("ds_stereo"))
-    job = ctx.jobs.create(owner="tester", dataset_id="ds_stereo", params=params, chunk_scans=1000)
+    weights = {"slam": 1.0, "texture": 1.0, "render": 1.0}
+    job = ctx.jobs.create(
+        owner="tester", dataset_id="ds_stereo", params=params, chunk_scans=1000,
+        stage_weights=weights,
+    )  # fmt: skip
     step = 0
     while (record := ctx.jobs.get(job["id"])) is not None and record["stage"] != "texture":
         assert advance_job(ctx, job["id"], step) == "advanced"
@@ -242,6 +246,10 @@ def test_texture_parts_fan_out_and_merge_to_the_bytes_of_run_slam(
     assert [n for s, _, n in _sent(ctx) if s == "texture"] == list(range(step, step + parts))
     stages.texture_part(ctx, record, 1)  # part 1's work, then "killed" before the marker
     assert advance_job(ctx, job["id"], step + 1) == "part-done"
+    moved = ctx.jobs.get(job["id"])
+    assert moved is not None  # a part moves the stage's accounts and the ETA
+    assert moved["stage_progress"]["texture"] == pytest.approx(1 / parts, abs=1e-6)
+    assert moved["stage_seconds"]["texture"] > 0 and moved["eta_s"] is not None
     _sent(ctx).clear()
     # A duplicate of a done part re-sends the parts neither done nor running (harmless
     # duplicates of queued ones; it repairs lost messages), never the done one.
