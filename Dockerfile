@@ -14,6 +14,7 @@ COPY pyproject.toml README.md ./
 COPY slam_core ./slam_core
 COPY service ./service
 COPY worker ./worker
+COPY slam_cli ./slam_cli
 RUN /opt/venv/bin/pip install --no-deps . \
     && find /opt/venv -name '__pycache__' -prune -exec rm -rf {} +
 

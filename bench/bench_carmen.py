@@ -29,8 +29,8 @@ from slam_core.backend import final_result
 from slam_core.calibration import Extrinsic
 from slam_core.config import RunParams
 from slam_core.engine import SlamEngine, SlamInputs
-from slam_core.io.carmen import read_carmen
-from slam_core.io.convert import LIDAR_HEIGHT_M, odometry_path
+from slam_core.io.carmen import LIDAR_HEIGHT_M, read_carmen
+from slam_core.io.convert import odometry_path
 from slam_core.metrics import trajectory_error
 from slam_core.odometry import DriftModel
 from slam_core.profiles import resolve as resolve_profile

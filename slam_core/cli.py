@@ -1,4 +1,8 @@
-"""The ``slam`` command line: generate, inspect, dead-reckon, evaluate, run and submit."""
+"""The core's ``slam`` commands: generate, inspect, dead-reckon, evaluate, convert and run.
+
+The ``slam`` console script (:mod:`slam_cli`, above the core and the service) adds the
+service client's commands (submit, jobs, status, download) through ``extra_commands``.
+"""
 
 from __future__ import annotations
 
@@ -8,10 +12,28 @@ import os
 import sys
 import types
 import typing
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from slam_core.errors import SlamError
+import yaml
+from pydantic import BaseModel, ValidationError
+
+from slam_core import __version__
+from slam_core.config import RunParams
+from slam_core.errors import ParameterError, SlamError
+from slam_core.io.convert import convert_carmen
+from slam_core.io.dataset import dataset_facts, open_dataset
+from slam_core.io.tum import read_tum, write_tum
+from slam_core.metrics import relative_pose_error_if_long, trajectory_error
+from slam_core.motion import odometry_of
+from slam_core.odometry import DriftModel
+from slam_core.profiles import dataset_profile
+from slam_core.synth.options import add_drive_arguments
+
+# Commands join the parser through these (the ``slam`` entry point above the core adds the
+# service client's; the core does not import the service).
+AddCommands = Callable[[Any], None]
 
 
 def _print_json(obj: object) -> None:
@@ -51,8 +73,6 @@ def add_model_arguments(
 ) -> None:
     """One ``--option`` per field of a pydantic model, typed from its annotation, in the
     ``--help`` sections of ``HELP_GROUPS``; nested models give ``--outer-inner`` options."""
-    from pydantic import BaseModel
-
     groups = groups if groups is not None else _groups(parser)
     for name, info in model.model_fields.items():
         dest = prefix + name
@@ -117,10 +137,6 @@ def model_values(args: argparse.Namespace) -> dict[str, Any]:
 
 def read_params_file(path: Path) -> dict[str, Any]:
     """The run parameters in a JSON or YAML file (the API's ``params`` object)."""
-    import yaml
-
-    from slam_core.errors import ParameterError
-
     try:
         text = path.read_text()
     except OSError as exc:
@@ -167,10 +183,6 @@ def model_from_args(model: type[Any], args: argparse.Namespace) -> Any:
     """Build the model from ``--params FILE`` (if given) with the options the user gave on
     top; validation errors become a ParameterError naming each option (or the file and
     the field) and its problem."""
-    from pydantic import ValidationError
-
-    from slam_core.errors import ParameterError
-
     params_file = getattr(args, "params", None)
     from_file = read_params_file(Path(params_file)) if params_file else {}
     options = {k: v for k, v in model_values(args).items() if k in model.model_fields}
@@ -200,6 +212,7 @@ def add_params_file_option(parser: argparse.ArgumentParser) -> None:
 
 # ---------------------------------------------------------------- commands
 def cmd_synth(args: argparse.Namespace) -> int:
+    # deferred: the generator (numba, OpenCV) is a tool above the core, loaded only to use it
     from slam_core.synth import SynthConfig, generate_drive
     from slam_core.synth.options import config_from_arguments
 
@@ -213,9 +226,6 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 
 def cmd_info(args: argparse.Namespace) -> int:
-    from slam_core.io.dataset import dataset_facts, open_dataset
-    from slam_core.profiles import dataset_profile
-
     dataset = open_dataset(args.dataset)
     facts = dataset_facts(dataset)
     facts["profile"] = dataset_profile(dataset).to_json()
@@ -224,10 +234,7 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 
 def cmd_deadreckon(args: argparse.Namespace) -> int:
-    from slam_core.io.dataset import open_dataset
-    from slam_core.io.tum import write_tum
-    from slam_core.motion import odometry_of
-    from slam_core.plotting import plot_paths
+    from slam_core.plotting import plot_paths  # deferred: matplotlib takes a second to load
 
     ds = open_dataset(args.dataset)
     odometry = odometry_of(ds)
@@ -246,9 +253,6 @@ def cmd_deadreckon(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from slam_core.io.tum import read_tum
-    from slam_core.metrics import relative_pose_error_if_long, trajectory_error
-
     estimate, reference = read_tum(Path(args.estimate)), read_tum(Path(args.reference))
     result = trajectory_error(estimate, reference)
     rpe = relative_pose_error_if_long(estimate, reference, args.delta)
@@ -277,8 +281,6 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 def writable_folder(path: Path, option: str = "--out") -> Path:
     """Create ``path`` (and parents) now, so a mistake is told before minutes of work."""
-    from slam_core.errors import ParameterError
-
     try:
         path.mkdir(parents=True, exist_ok=True)
         probe = path / ".slam-write-test"
@@ -322,8 +324,7 @@ def run_report(summary: dict[str, Any], out: Path) -> list[str]:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from slam_core.config import RunParams
-    from slam_core.pipeline import run_slam
+    from slam_core.pipeline import run_slam  # deferred: compiles numba kernels on import
 
     params = model_from_args(RunParams, args)
     out = writable_folder(Path(args.out))
@@ -334,9 +335,6 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_convert(args: argparse.Namespace) -> int:
-    from slam_core.io.convert import convert_carmen
-    from slam_core.odometry import DriftModel
-
     drift = None
     if args.drift:
         drift = DriftModel(
@@ -351,8 +349,6 @@ def cmd_convert(args: argparse.Namespace) -> int:
 
 
 def _drift_defaults() -> dict[str, float]:
-    from slam_core.odometry import DriftModel
-
     return dict(DriftModel().__dict__)
 
 
@@ -362,9 +358,7 @@ request the server refused as invalid); 3 the server is unreachable or refused t
 traceback); 130 interrupted."""
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from slam_core import __version__
-
+def build_parser(extra_commands: Sequence[AddCommands] = ()) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="slam",
         description=__doc__,
@@ -385,12 +379,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="render stereo image pairs (about 1 per second) and the true ground colour "
         "(default: on; --no-stereo for lidar, encoders and gyro only)",
     )
-    try:
-        from slam_core.synth.options import add_drive_arguments
-
-        add_drive_arguments(p)  # --world, --lidar-hz, speeds, wheel and gyro errors
-    except ImportError:  # generator not installed in this build
-        pass
+    # --world, --lidar-hz, speeds, wheel and gyro errors (options.py imports no kernels)
+    add_drive_arguments(p)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_synth)
 
@@ -439,22 +429,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="DIR", help="folder for the artefacts")
     p.add_argument("--quiet", action="store_true", help="no progress bars, no report")
     add_params_file_option(p)
-    from slam_core.config import RunParams
-
     add_model_arguments(p, RunParams)
     p.set_defaults(func=cmd_run)
 
-    try:
-        from service.client_cli import add_client_commands
-
-        add_client_commands(sub)
-    except ImportError:
-        pass
+    for add in extra_commands:
+        add(sub)
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def main(argv: list[str] | None = None, extra_commands: Sequence[AddCommands] = ()) -> int:
+    """The core's commands (``python -m slam_core``), and ``extra_commands`` when the
+    ``slam`` entry point (:mod:`slam_cli`) adds the client's."""
+    args = build_parser(extra_commands).parse_args(argv)
     name = f"slam {args.command}"
     try:
         return int(args.func(args))

@@ -57,9 +57,9 @@ from slam_core.particle_filter import (
     log_softmax_update,
     motion_noise_sigma,
     predict,
-    relative_motion,
     resample_indices,
 )
+from slam_core.se2 import relative_motion
 from slam_core.trajectory import Trajectory
 
 STATE_VERSION = 1

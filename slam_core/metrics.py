@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 
 from slam_core.errors import GeometryError
-from slam_core.trajectory import Trajectory, wrap_angle
+from slam_core.se2 import relative_motion, wrap
+from slam_core.trajectory import Trajectory
 
 
 def align_se2(src_xy: np.ndarray, dst_xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -56,16 +57,6 @@ def trajectory_error(est: Trajectory, ref: Trajectory, align: bool = True) -> di
     return result
 
 
-def _relative_motion(poses: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
-    """(M, 3) motion [dx, dy, dyaw] from pose i to pose j in the frame of pose i, for (M,)
-    index arrays into (N, 3) poses [x, y, yaw] (m, rad)."""
-    d = poses[j, :2] - poses[i, :2]
-    c, s = np.cos(poses[i, 2]), np.sin(poses[i, 2])
-    return np.column_stack(
-        [c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], poses[j, 2] - poses[i, 2]]
-    )
-
-
 def distance_pairs(xy: np.ndarray, delta_m: float) -> tuple[np.ndarray, np.ndarray]:
     """Index pairs (i, j) along a path of (N, 2) positions (m): from the first pose, the
     next pose once the distance travelled since the last chosen one reaches ``delta_m``,
@@ -111,11 +102,11 @@ def relative_pose_error(
             f"the reference travels {travelled[-1]:.1f} m over the estimate's time span, "
             f"less than one delta of {delta_m:g} m"
         )
-    r_est, r_ref = _relative_motion(est, i, j), _relative_motion(ref, i, j)
+    r_est, r_ref = relative_motion(est[i], est[j]), relative_motion(ref[i], ref[j])
     # E = r_ref^-1 r_est; its translation R_ref^T (t_est - t_ref) has the norm of the
     # difference, its rotation the difference of the yaw changes.
     trans = np.linalg.norm(r_est[:, :2] - r_ref[:, :2], axis=1)
-    rot_deg = np.degrees(np.abs(wrap_angle(r_est[:, 2] - r_ref[:, 2])))
+    rot_deg = np.degrees(np.abs(wrap(r_est[:, 2] - r_ref[:, 2])))
     length = travelled[j] - travelled[i]
     return {
         "delta_m": float(delta_m),

@@ -13,16 +13,31 @@ with sinc(a) = sin(a) / a. Everything is vectorised over the whole drive.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
-from slam_core.calibration import EncoderParams, Extrinsic
+from slam_core.calibration import Calibration, EncoderParams, Extrinsic
 from slam_core.errors import GeometryError
 from slam_core.trajectory import Trajectory
 
-if TYPE_CHECKING:
-    from slam_core.io.dataset import Dataset
+
+class MotionInput(Protocol):
+    """What the motion model reads from a dataset (``io.dataset.Dataset`` is one), named
+    here so the model does not depend on the reader above it."""
+
+    @property
+    def calibration(self) -> Calibration: ...
+    @property
+    def encoder_t(self) -> np.ndarray: ...
+    @property
+    def encoder_counts(self) -> np.ndarray: ...
+    @property
+    def fog_t(self) -> np.ndarray: ...
+    @property
+    def fog_delta(self) -> np.ndarray: ...
+    @property
+    def odometry(self) -> Trajectory | None: ...
 
 
 def sinc(a: np.ndarray) -> np.ndarray:
@@ -104,7 +119,7 @@ def dead_reckon(
     return Trajectory(t_ns=encoder_t.copy(), poses=integrate(origin, distance, d_yaw))
 
 
-def odometry_of(dataset: Dataset) -> Trajectory:
+def odometry_of(dataset: MotionInput) -> Trajectory:
     """The dataset's odometry: its own (a log that stores poses), else dead reckoning
     from encoders and gyro with its calibration. The one motion input of the engine."""
     if dataset.odometry is not None:
@@ -118,23 +133,3 @@ def odometry_of(dataset: Dataset) -> Trajectory:
         cal.encoder,
         cal.vehicle_to_fog,
     )
-
-
-def relative_motion(poses: np.ndarray) -> np.ndarray:
-    """(K-1, 3) increments [dx, dy, dyaw] between consecutive (K, 3) poses.
-
-    Expressed in the earlier pose's frame, so they can be applied to any other pose.
-    """
-    d = np.diff(poses, axis=0)
-    c, s = np.cos(poses[:-1, 2]), np.sin(poses[:-1, 2])
-    return np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]])
-
-
-def compose(poses: np.ndarray, increments: np.ndarray) -> np.ndarray:
-    """Apply body-frame increments (..., 3) to poses (..., 3): the inverse of relative_motion."""
-    c, s = np.cos(poses[..., 2]), np.sin(poses[..., 2])
-    out = np.empty(np.broadcast_shapes(poses.shape, increments.shape))
-    out[..., 0] = poses[..., 0] + c * increments[..., 0] - s * increments[..., 1]
-    out[..., 1] = poses[..., 1] + s * increments[..., 0] + c * increments[..., 1]
-    out[..., 2] = poses[..., 2] + increments[..., 2]
-    return out

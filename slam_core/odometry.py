@@ -17,7 +17,8 @@ import numpy as np
 
 from slam_core.calibration import EncoderParams
 from slam_core.motion import integrate
-from slam_core.trajectory import Trajectory, wrap_angle
+from slam_core.se2 import wrap
+from slam_core.trajectory import Trajectory
 
 
 @dataclass(frozen=True)
@@ -52,9 +53,9 @@ def drivable_path(reference: Trajectory, rate_hz: float) -> WheelPath:
     d = np.diff(p, axis=0)
     heading = np.arctan2(d[:, 1], d[:, 0])
     length = np.hypot(d[:, 0], d[:, 1])
-    turn1 = np.where(length > 1e-9, wrap_angle(heading - p[:-1, 2]), 0.0)
+    turn1 = np.where(length > 1e-9, wrap(heading - p[:-1, 2]), 0.0)
     backwards = np.abs(turn1) > np.pi / 2
-    turn1 = np.where(backwards, wrap_angle(turn1 - np.pi), turn1)
+    turn1 = np.where(backwards, wrap(turn1 - np.pi), turn1)
     signed = np.where(backwards, -length, length)
     turn2 = d[:, 2] - turn1
     # Each step's time is split in three equal phases; cumulative "progress" of the three

@@ -11,38 +11,12 @@ from typing import Literal
 import numpy as np
 
 from slam_core.errors import GeometryError, ParameterError
+from slam_core.se2 import compose
 
 
 def _check_particles(particles: np.ndarray) -> None:
     if particles.ndim != 2 or particles.shape[1] != 3:
         raise GeometryError(f"particles must be (N, 3) [x, y, yaw], got {particles.shape}")
-
-
-def relative_motion(prev: np.ndarray, curr: np.ndarray) -> np.ndarray:
-    """Increment from pose ``prev`` to ``curr`` expressed in ``prev``'s frame.
-
-    prev, curr: (..., 3) [x, y, yaw] world poses (m, rad). Returns (..., 3)
-    [dx_forward, dy_left, dyaw] (m, m, rad), the yaw difference not wrapped (odometry yaw
-    is continuous).
-    """
-    d = np.asarray(curr, dtype=np.float64) - np.asarray(prev, dtype=np.float64)
-    c, s = np.cos(prev[..., 2]), np.sin(prev[..., 2])
-    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], d[..., 2]], -1)
-
-
-def compose(poses: np.ndarray, increments: np.ndarray) -> np.ndarray:
-    """Apply body-frame increments to poses.
-
-    poses: (N, 3) world poses [x, y, yaw] (m, rad); increments: (N, 3) or (3,)
-    [dx_forward, dy_left, dyaw] in each pose's own frame. Returns (N, 3) world poses.
-    """
-    inc = np.broadcast_to(increments, poses.shape)
-    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
-    out = np.empty_like(poses)
-    out[:, 0] = poses[:, 0] + c * inc[:, 0] - s * inc[:, 1]
-    out[:, 1] = poses[:, 1] + s * inc[:, 0] + c * inc[:, 1]
-    out[:, 2] = poses[:, 2] + inc[:, 2]
-    return out
 
 
 def motion_noise_sigma(

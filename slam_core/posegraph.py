@@ -28,6 +28,7 @@ import gtsam
 import numpy as np
 
 from slam_core.errors import GeometryError
+from slam_core.se2 import between, wrap
 
 # Edge kinds: the filter's (or scan matching's) step, odometry, a verified loop closure.
 SEQUENTIAL, ODOMETRY, LOOP = 0, 1, 2
@@ -69,43 +70,6 @@ class Edges:
     def add(self, i: int, j: int, z: np.ndarray, info: np.ndarray, kind: int) -> None:
         """Append one edge."""
         self.extend(np.array([i]), np.array([j]), np.asarray(z)[None], info, kind)
-
-
-# --- SE(2) ------------------------------------------------------------------------------
-def wrap(a: np.ndarray | float) -> np.ndarray:
-    """Angles wrapped to [-pi, pi)."""
-    return (np.asarray(a, dtype=np.float64) + np.pi) % (2.0 * np.pi) - np.pi
-
-
-def between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Pose ``b`` in the frame of pose ``a``: (..., 3), yaw wrapped."""
-    a = np.asarray(a, dtype=np.float64)
-    b = np.asarray(b, dtype=np.float64)
-    d = b - a
-    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
-    return np.stack(
-        [c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], wrap(d[..., 2])], -1
-    )
-
-
-def oplus(a: np.ndarray, z: np.ndarray) -> np.ndarray:
-    """Pose ``a`` composed with the relative pose ``z`` (..., 3)."""
-    a = np.asarray(a, dtype=np.float64)
-    z = np.asarray(z, dtype=np.float64)
-    c, s = np.cos(a[..., 2]), np.sin(a[..., 2])
-    return np.stack(
-        [
-            a[..., 0] + c * z[..., 0] - s * z[..., 1],
-            a[..., 1] + s * z[..., 0] + c * z[..., 1],
-            a[..., 2] + z[..., 2],
-        ],
-        -1,
-    )
-
-
-def inverse(z: np.ndarray) -> np.ndarray:
-    """The inverse relative pose (..., 3): ``oplus(oplus(a, z), inverse(z)) == a``."""
-    return between(z, np.zeros_like(np.asarray(z, dtype=np.float64)))
 
 
 def information(sigma_xy: float, sigma_yaw: float) -> np.ndarray:

@@ -49,6 +49,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from slam_core import posegraph as pg
+from slam_core import se2
 from slam_core.likelihood import FieldWindow
 from slam_core.posegraph_match import (
     MapModel,
@@ -226,12 +227,12 @@ def carry(poses: np.ndarray, key: np.ndarray, key_new: np.ndarray) -> np.ndarray
     span = dist[key[after]] - dist[key[before]]
     w = np.where(span > 0, (dist - dist[key[before]]) / np.where(span > 0, span, 1.0), 0.0)
     w = np.clip(w, 0.0, 1.0)[:, None]
-    via_before = pg.oplus(key_new[before], pg.between(poses[key[before]], poses))
-    via_after = pg.oplus(key_new[after], pg.between(poses[key[after]], poses))
+    via_before = se2.compose(key_new[before], se2.between(poses[key[before]], poses))
+    via_after = se2.compose(key_new[after], se2.between(poses[key[after]], poses))
     d = via_after - via_before
-    d[:, 2] = pg.wrap(d[:, 2])
+    d[:, 2] = se2.wrap(d[:, 2])
     out = via_before + w * d
-    out[:, 2] = poses[:, 2] + pg.wrap(out[:, 2] - poses[:, 2])
+    out[:, 2] = poses[:, 2] + se2.wrap(out[:, 2] - poses[:, 2])
     return out
 
 
@@ -287,7 +288,7 @@ def sequential_edges(
     volume); with ``odometry`` (K, 3) also the odometry's step."""
     p = params
     n = poses.shape[0]
-    z = pg.between(poses[:-1], poses[1:])
+    z = se2.between(poses[:-1], poses[1:])
     length = np.hypot(z[:, 0], z[:, 1])
     var_yaw = math.radians(p.seq_sigma_yaw_deg) ** 2 + p.seq_q_yaw * length
     info = pg.informations(p.seq_sigma_xy**2 + p.seq_q_xy * length, var_yaw)
@@ -296,7 +297,7 @@ def sequential_edges(
     edges = pg.Edges()
     edges.extend(np.arange(n - 1), np.arange(1, n), z, info, pg.SEQUENTIAL)
     if odometry is not None:
-        zo = pg.between(odometry[:-1], odometry[1:])
+        zo = se2.between(odometry[:-1], odometry[1:])
         sxy = p.odo_sigma_xy + p.odo_frac * np.hypot(zo[:, 0], zo[:, 1])
         syaw = math.radians(p.odo_sigma_yaw_deg) + p.odo_yaw_frac * np.abs(zo[:, 2])
         oinfo = pg.informations(sxy**2, syaw**2)
@@ -325,7 +326,7 @@ def _refine_steps(
         guess = (
             poses[k + 1]
             if odometry is None
-            else pg.oplus(poses[k], pg.between(*odometry[k : k + 2]))
+            else se2.compose(poses[k], se2.between(*odometry[k : k + 2]))
         )
         grid = build_grid(poses, points, sensor_xy, p.fine_resolution, [k], p.map_model)
         pose, score, vol, yaw = correlate(
@@ -333,7 +334,7 @@ def _refine_steps(
         )
         if score / points[k + 1].shape[0] < p.seq_min_score:
             continue
-        z[k] = pg.between(poses[k], pose)
+        z[k] = se2.between(poses[k], pose)
         cov_world = match_covariance(vol, yaw, p.fine_resolution, p.match_temperature)
         c, s = math.cos(poses[k, 2]), math.sin(poses[k, 2])
         rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -493,7 +494,7 @@ def verify_match(
     if m.second > p.max_second:
         return "ambiguous"
     e = m.pose - guess
-    e[2] = float(pg.wrap(e[2]))
+    e[2] = float(se2.wrap(e[2]))
     cov = prior_cov + np.diag(
         [p.loop_sigma_xy**2, p.loop_sigma_xy**2, math.radians(p.loop_sigma_yaw_deg) ** 2]
     )
@@ -524,10 +525,10 @@ def pairwise_consistency(
         )[0]
         # pose of j_a in the frame of j_a, walked round the cycle: identity if consistent
         x = np.broadcast_to(z[a], (b.size, 3))
-        x = pg.oplus(x, pg.between(poses[ia[a]], poses[ia[b]]))
-        x = pg.oplus(x, pg.inverse(z[b]))
-        x = pg.oplus(x, pg.between(poses[ja[b]], poses[ja[a]]))
-        x[:, 2] = pg.wrap(x[:, 2])
+        x = se2.compose(x, se2.between(poses[ia[a]], poses[ia[b]]))
+        x = se2.compose(x, se2.inverse(z[b]))
+        x = se2.compose(x, se2.between(poses[ja[b]], poses[ja[a]]))
+        x[:, 2] = se2.wrap(x[:, 2])
         total = cov[a] + cov[b]
         total += chain_cov(dist[ia[a]] - dist[ia[b]], params)
         total += chain_cov(dist[ja[a]] - dist[ja[b]], params)
@@ -712,5 +713,5 @@ def _detect(
             if why is not None:
                 setattr(stats, why, getattr(stats, why) + 1)
                 continue
-            new.append(Loop(j, i, pg.between(x[j], m.pose), loop_cov_j))
+            new.append(Loop(j, i, se2.between(x[j], m.pose), loop_cov_j))
     return new

@@ -20,7 +20,7 @@ import numpy as np
 
 from slam_core import kernels, likelihood
 from slam_core.grid import TiledGrid
-from slam_core.posegraph import oplus
+from slam_core.se2 import compose
 
 
 @dataclass(frozen=True)
@@ -223,7 +223,7 @@ def local_cloud(
     clouds = []
     for q in nodes:
         if points[q].shape[0]:
-            world = oplus(poses[q], np.column_stack([points[q], np.zeros(points[q].shape[0])]))
+            world = compose(poses[q], np.column_stack([points[q], np.zeros(points[q].shape[0])]))
             clouds.append(world[:, :2])
     if not clouds:
         return np.zeros((0, 2))

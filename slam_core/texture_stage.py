@@ -20,6 +20,7 @@ import numpy as np
 
 from slam_core.calibration import Calibration
 from slam_core.errors import DatasetError, SlamError
+from slam_core.io.truth_texture import TRUTH_TEXTURE_META, read_truth_texture
 from slam_core.texture import (
     RoadView,
     StereoRig,
@@ -239,11 +240,9 @@ def texture_metrics(
     Coverage: the share of road cells within ``radius_m`` of the path that got colour.
     Colour error: mean absolute RGB difference (0-255) over the covered road cells.
     """
-    from slam_core.synth.groundtex import TRUTH_TEXTURE_META, read_ground_truth
-
     if not (dataset_root / TRUTH_TEXTURE_META).is_file():
         return None
-    _, truth = read_ground_truth(dataset_root)
+    _, truth = read_truth_texture(dataset_root)
     res = truth.resolution_m
     rows, cols = np.nonzero(truth.road)
     height = truth.road.shape[0]

@@ -9,11 +9,6 @@ import numpy as np
 from slam_core.errors import GeometryError
 
 
-def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
-    """Angles in radians wrapped to [-pi, pi)."""
-    return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
-
-
 @dataclass(frozen=True)
 class Trajectory:
     """Stamped planar poses.

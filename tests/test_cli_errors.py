@@ -22,7 +22,7 @@ def slam(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
     env = {**os.environ, "PYTHONPATH": str(REPO), "SLAM_API_KEY": "k"}
     env.pop("SLAM_DEBUG", None)
     return subprocess.run(
-        [sys.executable, "-m", "slam_core", *args],
+        [sys.executable, "-m", "slam_cli", *args],
         capture_output=True, text=True, timeout=timeout, env=env, cwd=REPO,
     )  # fmt: skip
 

@@ -17,7 +17,7 @@ from slam_core.calibration import Extrinsic
 from slam_core.config import RunParams
 from slam_core.engine import SlamEngine, SlamInputs
 from slam_core.errors import ParameterError, SlamError
-from slam_core.particle_filter import compose, relative_motion
+from slam_core.se2 import compose, relative_motion
 from slam_core.trajectory import Trajectory
 
 

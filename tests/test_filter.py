@@ -8,26 +8,13 @@ import pytest
 from slam_core.config import RunParams
 from slam_core.errors import ParameterError
 from slam_core.particle_filter import (
-    compose,
     effective_sample_size,
     log_softmax_update,
     motion_noise_sigma,
     predict,
-    relative_motion,
     resample_indices,
     softmax,
 )
-
-
-def test_compose_inverts_relative_motion() -> None:
-    rng = np.random.default_rng(0)
-    a = rng.uniform([-50, -50, -4], [50, 50, 4], size=(500, 3))
-    b = rng.uniform([-50, -50, -4], [50, 50, 4], size=(500, 3))
-    inc = relative_motion(a, b)
-    assert np.allclose(compose(a, inc), b)
-    # The increment is in a's frame: straight ahead of a pose facing +y is +x.
-    assert np.allclose(relative_motion(np.array([0, 0, np.pi / 2]), np.array([0, 2.0, np.pi / 2])),
-                       [2.0, 0.0, 0.0])  # fmt: skip
 
 
 def test_noise_in_proportion_to_motion_and_none_standing_still() -> None:

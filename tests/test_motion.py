@@ -8,12 +8,10 @@ import pytest
 from slam_core.calibration import EncoderParams, Extrinsic
 from slam_core.io.dataset import open_dataset
 from slam_core.motion import (
-    compose,
     dead_reckon,
     gyro_yaw_increments,
     integrate,
     odometry_of,
-    relative_motion,
     sinc,
     velocities,
 )
@@ -74,14 +72,6 @@ def test_gyro_mounting_rotation_is_applied() -> None:
     delta[:, 0] = 0.01  # the gyro's x axis points up in this mounting
     up_x = Extrinsic(np.array([[0.0, 0, -1], [0, 1, 0], [1, 0, 0]]), np.zeros(3))
     assert gyro_yaw_increments(fog_t, delta, np.array([0, 10]), up_x)[0] == pytest.approx(0.1)
-
-
-def test_relative_motion_and_compose_round_trip() -> None:
-    rng = np.random.default_rng(2)
-    poses = np.cumsum(rng.normal(0, 1, (50, 3)), axis=0)
-    inc = relative_motion(poses)
-    rebuilt = compose(poses[:-1], inc)
-    assert np.allclose(rebuilt, poses[1:])
 
 
 def test_dead_reckoning_of_a_dataset_follows_the_arc(small_dataset: Path) -> None:

@@ -13,6 +13,7 @@ from shared_paths import CARMEN
 from slam_core import posegraph as pg
 from slam_core import posegraph_loops as pl
 from slam_core import posegraph_match as pm
+from slam_core import se2
 from slam_core.metrics import align_se2
 
 
@@ -60,11 +61,11 @@ def _route(waypoints: list[tuple[float, float]], step: float = 1.0) -> np.ndarra
 
 def _drifted(poses: np.ndarray, yaw_per_m: float) -> np.ndarray:
     """The same steps with a heading bias of ``yaw_per_m`` rad per metre added."""
-    steps = pg.between(poses[:-1], poses[1:])
+    steps = se2.between(poses[:-1], poses[1:])
     out = [poses[0]]
     for z in steps:
         bias = yaw_per_m * math.hypot(z[0], z[1])
-        out.append(pg.oplus(out[-1], z + np.array([0.0, 0.0, bias])))
+        out.append(se2.compose(out[-1], z + np.array([0.0, 0.0, bias])))
     return np.array(out)
 
 
@@ -80,40 +81,29 @@ def _square(n_side: int = 10, step: float = 1.0) -> np.ndarray:
     for _ in range(4):
         for q in range(n_side):
             inc = np.array([step, 0.0, np.pi / 2 if q == n_side - 1 else 0.0])
-            poses.append(pg.oplus(poses[-1], inc))
+            poses.append(se2.compose(poses[-1], inc))
     return np.array(poses)
 
 
 def _chain(poses: np.ndarray, sigma_xy: float = 0.05, sigma_yaw: float = 0.01) -> pg.Edges:
     edges = pg.Edges()
     n = poses.shape[0]
-    z = pg.between(poses[:-1], poses[1:])
+    z = se2.between(poses[:-1], poses[1:])
     edges.extend(
         np.arange(n - 1), np.arange(1, n), z, pg.information(sigma_xy, sigma_yaw), pg.SEQUENTIAL
     )
     return edges
 
 
-def test_between_oplus_inverse_roundtrip() -> None:
-    rng = np.random.default_rng(1)
-    a = rng.normal(size=(20, 3))
-    b = rng.normal(size=(20, 3))
-    back = pg.oplus(a, pg.between(a, b))
-    np.testing.assert_allclose(back[:, :2], b[:, :2], atol=1e-12)
-    np.testing.assert_allclose(pg.wrap(back[:, 2] - b[:, 2]), 0.0, atol=1e-12)
-    again = pg.oplus(pg.oplus(a, b), pg.inverse(b))
-    np.testing.assert_allclose(again[:, :2], a[:, :2], atol=1e-12)
-
-
 def test_solver_recovers_the_known_answer_from_a_noisy_start() -> None:
     truth = _square()
     edges = _chain(truth)
-    edges.add(0, truth.shape[0] - 1, pg.between(truth[0], truth[-1]), np.eye(3) * 400, pg.LOOP)
+    edges.add(0, truth.shape[0] - 1, se2.between(truth[0], truth[-1]), np.eye(3) * 400, pg.LOOP)
     start = truth + np.random.default_rng(0).normal(scale=[0.3, 0.3, 0.05], size=truth.shape)
     start[0] = truth[0]
     out = pg.solve(start, edges)
     np.testing.assert_allclose(out[:, :2], truth[:, :2], atol=1e-5)
-    np.testing.assert_allclose(pg.wrap(out[:, 2] - truth[:, 2]), 0.0, atol=1e-6)
+    np.testing.assert_allclose(se2.wrap(out[:, 2] - truth[:, 2]), 0.0, atol=1e-6)
     assert np.array_equal(out, pg.solve(start, edges))  # deterministic
 
 
@@ -123,7 +113,7 @@ def test_loop_closes_drift_and_false_loop_is_switched_off() -> None:
     edges = _chain(drifted)
     n = truth.shape[0]
     for a, b in ((0, n - 1), (1, n - 2), (0, n - 2)):
-        edges.add(a, b, pg.between(truth[a], truth[b]), pg.information(0.05, 0.01), pg.LOOP)
+        edges.add(a, b, se2.between(truth[a], truth[b]), pg.information(0.05, 0.01), pg.LOOP)
     edges.add(5, 20, np.array([1.0, 0.0, 0.0]), pg.information(0.05, 0.01), pg.LOOP)  # false
     out = drifted
     for phi in (1e4, 1e3, 1e2, 5.0):
@@ -169,7 +159,7 @@ def test_match_recovers_an_offset_on_the_lattice() -> None:
         np.deg2rad(4.0),
     )
     assert np.hypot(*(m.pose[:2] - truth[:2])) < 0.15  # 1.8 m and 3 deg off at the start
-    assert abs(pg.wrap(m.pose[2] - truth[2])) < np.deg2rad(0.5)
+    assert abs(se2.wrap(m.pose[2] - truth[2])) < np.deg2rad(0.5)
     assert pl.verify_match(m, guess, np.diag([4.0, 4.0, 0.01]), p) is None
 
 
@@ -182,10 +172,10 @@ def test_pcm_keeps_the_consistent_loops_and_drops_a_look_alike_group() -> None:
     dist = pl.travelled(truth)
     cov = np.diag([0.04, 0.04, 1e-4])
     true_pairs = [(j, j + 300) for j in range(2, 40, 4)]  # the revisit of the first street
-    loops = [pl.Loop(j, i, pg.between(truth[j], truth[i]), cov) for j, i in true_pairs]
+    loops = [pl.Loop(j, i, se2.between(truth[j], truth[i]), cov) for j, i in true_pairs]
     shift = np.array([30.0, 0.0, 0.0])  # the claimed match is the next intersection east
-    false = [pl.Loop(j, i, pg.between(truth[j] + shift, truth[i]), cov) for j, i in true_pairs[:4]]
-    lone = pl.Loop(60, 200, pg.between(truth[60], truth[200]) + np.array([0.0, 5.0, 0.0]), cov)
+    false = [pl.Loop(j, i, se2.between(truth[j] + shift, truth[i]), cov) for j, i in true_pairs[:4]]
+    lone = pl.Loop(60, 200, se2.between(truth[60], truth[200]) + np.array([0.0, 5.0, 0.0]), cov)
     keep = pl.consistent_set([*loops, *false, lone], truth, dist, p)
     assert keep[: len(loops)].all()
     assert not keep[len(loops) :].any()
@@ -207,7 +197,7 @@ def test_revisit_drive_is_corrected_and_no_false_loop_is_kept() -> None:
     # every kept loop is the true relative pose, none one block off
     assert result.stats.accepted >= 5
     for lp in result.loops:
-        err = pg.between(pg.between(truth[lp.j], truth[lp.i]), lp.z)
+        err = se2.between(se2.between(truth[lp.j], truth[lp.i]), lp.z)
         assert np.hypot(err[0], err[1]) < 0.5, lp
     before, after = _rmse(drifted, truth), _rmse(result.poses, truth)
     assert before > 0.5  # the drift the front end leaves: 2.8 m off on its return

@@ -12,11 +12,11 @@ from shared_paths import REAL_PARAM
 
 from slam_core.calibration import EncoderParams
 from slam_core.errors import ParameterError
+from slam_core.io.csvwrite import csv_bytes
 from slam_core.io.paramfiles import read_calibration
 from slam_core.io.paramwrite import write_param_dir
 from slam_core.synth import SynthConfig, build_scene, generate_drive
 from slam_core.synth.config import KAIST_LIDAR_ROTATION, KAIST_LIDAR_TRANSLATION
-from slam_core.synth.csvwrite import csv_bytes
 from slam_core.synth.raycast import _hit_box, beam_directions, box_table, build_grid, cast_scans
 
 SENSOR_FILES = ("lidar.csv", "encoder.csv", "fog.csv")

@@ -18,6 +18,8 @@ from service.logs import configure_logging
 from service.queue import TaskQueue, celery_config
 from service.settings import Settings, get_settings
 from service.storage import Storage
+from worker.context import WorkerContext
+from worker.sweeper import Sweeper
 
 
 def make_celery(settings: Settings) -> Celery:
@@ -47,9 +49,6 @@ def _json_logs(**_: Any) -> None:
 @worker_ready.connect
 def _start_sweeper(sender: Any = None, **_: Any) -> None:
     """In the worker's main process (after the pool has forked): the stall sweeper."""
-    from worker.runner import WorkerContext
-    from worker.sweeper import Sweeper
-
     settings = get_settings()
     ctx = WorkerContext(
         settings=settings,

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from slam_core.calibration import Calibration, EncoderParams, Extrinsic, LidarParams
 from slam_core.errors import DatasetError
 from slam_core.trajectory import Trajectory
 
@@ -257,4 +258,32 @@ def read_carmen(path: str | Path, max_range: float | None = None) -> CarmenLog:
         odometry=Trajectory(o_t, _unwrap(o_p)),
         laser_offset_x=laser_offset,
         warnings=tuple(warnings),
+    )
+
+
+# A Pioneer-class indoor robot: the logs carry no wheel data, so any consistent choice works.
+DEFAULT_ROBOT = EncoderParams(
+    resolution=2048, left_diameter=0.195, right_diameter=0.195, wheel_base=0.33
+)
+LIDAR_HEIGHT_M = 0.3
+
+
+def carmen_calibration(log: CarmenLog, encoder: EncoderParams = DEFAULT_ROBOT) -> Calibration:
+    """Parameter files for a converted log: level lidar at the laser offset, no cameras."""
+    # Rounded so the text files say "1", not "1.0000000000000013".
+    step = round(float(np.rad2deg(log.beam_angles[1] - log.beam_angles[0])), 9)
+    start = round(float(np.rad2deg(log.beam_angles[0])), 9)
+    end = round(float(np.rad2deg(log.beam_angles[-1])), 9)
+    lidar = LidarParams(
+        fov_deg=round(step * log.beam_angles.shape[0], 6),
+        start_angle_deg=start,
+        end_angle_deg=end,
+        angular_resolution_deg=step,
+        max_range=log.max_range,
+    )
+    return Calibration(
+        encoder=encoder,
+        lidar=lidar,
+        vehicle_to_lidar=Extrinsic(np.eye(3), np.array([log.laser_offset_x, 0.0, LIDAR_HEIGHT_M])),
+        vehicle_to_fog=Extrinsic.identity(),
     )

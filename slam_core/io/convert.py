@@ -12,8 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from slam_core.calibration import Calibration, EncoderParams, Extrinsic, LidarParams
-from slam_core.io.carmen import CarmenLog, read_carmen
+from slam_core.calibration import EncoderParams
+from slam_core.io.carmen import DEFAULT_ROBOT, CarmenLog, carmen_calibration, read_carmen
+from slam_core.io.csvwrite import write_csv_rows
 from slam_core.io.paramwrite import write_param_dir
 from slam_core.io.tum import write_tum
 from slam_core.odometry import (
@@ -24,36 +25,9 @@ from slam_core.odometry import (
     gyro_increments,
     wheel_ticks,
 )
-from slam_core.synth.csvwrite import write_csv_rows
 
-# A Pioneer-class indoor robot: the logs carry no wheel data, so any consistent choice works.
-DEFAULT_ROBOT = EncoderParams(
-    resolution=2048, left_diameter=0.195, right_diameter=0.195, wheel_base=0.33
-)
-LIDAR_HEIGHT_M = 0.3
 ENCODER_RATE_HZ = 50.0
 GYRO_SAMPLES_PER_ENCODER_STEP = 4
-
-
-def carmen_calibration(log: CarmenLog, encoder: EncoderParams = DEFAULT_ROBOT) -> Calibration:
-    """Parameter files for a converted log: level lidar at the laser offset, no cameras."""
-    # Rounded so the text files say "1", not "1.0000000000000013".
-    step = round(float(np.rad2deg(log.beam_angles[1] - log.beam_angles[0])), 9)
-    start = round(float(np.rad2deg(log.beam_angles[0])), 9)
-    end = round(float(np.rad2deg(log.beam_angles[-1])), 9)
-    lidar = LidarParams(
-        fov_deg=round(step * log.beam_angles.shape[0], 6),
-        start_angle_deg=start,
-        end_angle_deg=end,
-        angular_resolution_deg=step,
-        max_range=log.max_range,
-    )
-    return Calibration(
-        encoder=encoder,
-        lidar=lidar,
-        vehicle_to_lidar=Extrinsic(np.eye(3), np.array([log.laser_offset_x, 0.0, LIDAR_HEIGHT_M])),
-        vehicle_to_fog=Extrinsic.identity(),
-    )
 
 
 def odometry_path(log: CarmenLog, drift: DriftModel | None, seed: int) -> WheelPath:

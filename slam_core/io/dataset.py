@@ -13,7 +13,7 @@ import numpy as np
 from slam_core.calibration import Calibration
 from slam_core.errors import ArchiveError, DatasetError
 from slam_core.io.archive import ARCHIVE_KINDS, is_archive, sniff_format, unpack_archive
-from slam_core.io.carmen import CarmenLog, is_carmen_log, read_carmen
+from slam_core.io.carmen import CarmenLog, carmen_calibration, is_carmen_log, read_carmen
 from slam_core.io.paramfiles import read_calibration
 from slam_core.io.plausibility import (
     check_gyro,
@@ -24,6 +24,7 @@ from slam_core.io.plausibility import (
 )
 from slam_core.io.sensors import check_finite, check_timestamps, read_csv_columns
 from slam_core.io.tum import read_tum
+from slam_core.motion import odometry_of
 from slam_core.trajectory import Trajectory
 
 LIDAR_FILE = "sensor_data/lidar.csv"
@@ -207,8 +208,6 @@ def dataset_from_carmen(log: CarmenLog) -> Dataset:
     odometry stored with each scan). The poses stored with the scans are not taken as
     ground truth, since only "corrected" logs hold a reference there.
     """
-    from slam_core.io.convert import carmen_calibration
-
     odometry = log.odometry if len(log.odometry) >= 2 else log.scan_odometry_trajectory
     empty_t = np.zeros(0, dtype=np.int64)
     return Dataset(
@@ -287,8 +286,6 @@ def open_dataset(path: str | Path, *, max_wheel_speed: float = DEFAULT_MAX_WHEEL
 
 def dataset_facts(ds: Dataset) -> dict[str, object]:
     """Counts, rates, duration and odometry extent: what ``slam info`` and the API show."""
-    from slam_core.motion import odometry_of
-
     odometry = odometry_of(ds)
     xy = odometry.xy
     valid = ds.lidar_ranges > 0

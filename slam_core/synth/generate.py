@@ -23,16 +23,12 @@ import numpy as np
 
 from slam_core.calibration import Calibration
 from slam_core.errors import ParameterError
+from slam_core.io.csvwrite import write_csv_rows
 from slam_core.io.paramwrite import write_param_dir
+from slam_core.io.truth_texture import TRUTH_ROAD_MASK, TRUTH_TEXTURE, TRUTH_TEXTURE_META
 from slam_core.io.tum import write_tum
 from slam_core.synth.config import SynthConfig
-from slam_core.synth.csvwrite import write_csv_rows
-from slam_core.synth.groundtex import (
-    TRUTH_ROAD_MASK,
-    TRUTH_TEXTURE,
-    TRUTH_TEXTURE_META,
-    truth_texture,
-)
+from slam_core.synth.groundtex import truth_texture
 from slam_core.synth.raycast import BoxGrid, beam_directions, build_grid, cast_scans
 from slam_core.synth.route import Drive, plan_drive
 from slam_core.synth.sensors import (

@@ -24,7 +24,6 @@ cell's truth is the mean colour over the cell and distant texture does not alias
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -33,14 +32,14 @@ import cv2
 import numba as nb
 import numpy as np
 
-from slam_core.errors import DatasetError, GeometryError, ParameterError
+from slam_core.errors import GeometryError, ParameterError
+from slam_core.io.truth_texture import (
+    GroundTruthTexture,
+    read_truth_texture,
+)
 from slam_core.synth.world import City
 
 LOT, SIDEWALK, KERB, ROAD = 0, 1, 2, 3  # ground kinds (ground_kind)
-# Files of a generated dataset's ground truth texture (see GroundTruthTexture.metadata).
-TRUTH_TEXTURE = "ground_truth_texture.npy"
-TRUTH_TEXTURE_META = "ground_truth_texture.json"
-TRUTH_ROAD_MASK = "ground_truth_road_mask.npy"
 KERB_M = 0.25
 
 _M32 = 0xFFFFFFFF
@@ -461,51 +460,6 @@ def ground_kind(xy: np.ndarray, layout: GroundLayout) -> np.ndarray:
     return _evaluate(xy, layout, 0.0)[1]
 
 
-@dataclass(frozen=True)
-class GroundTruthTexture:
-    """The true ground colour on a grid of square cells around a driven path.
-
-    ``rgb`` (H, W, 3) uint8: mean colour over each cell; ``road`` (H, W) bool: the cell
-    centre is on the road surface; ``known`` (H, W) bool: the cell centre lies within
-    ``band_m`` of the path (``rgb`` and ``road`` are 0 / False elsewhere). Row 0 is the
-    highest y (north up), column 0 the lowest x, as ``TextureMap.mean_image``: cell
-    (row r, col c) covers x in [(i0 + c) res, (i0 + c + 1) res) and y in
-    [(j0 + H - 1 - r) res, (j0 + H - r) res), the cells of ``TextureMap`` (floor(xy / res)).
-    """
-
-    rgb: np.ndarray
-    road: np.ndarray
-    known: np.ndarray
-    resolution_m: float
-    i0: int
-    j0: int
-    band_m: float
-
-    def metadata(self) -> dict[str, Any]:
-        """JSON description of the grid (file ``ground_truth_texture.json``)."""
-        h, w = self.road.shape
-        res = self.resolution_m
-        return {
-            "resolution_m": res,
-            "shape": [h, w],
-            "origin_xy_m": [self.i0 * res, self.j0 * res],
-            "cell_index_origin": [self.i0, self.j0],
-            "indexing": (
-                "row 0 = highest y (north up), column 0 = lowest x; cell (row r, col c) "
-                "covers x in [(i0 + c) res, (i0 + c + 1) res), y in [(j0 + H - 1 - r) res, "
-                "(j0 + H - r) res), world frame of the first vehicle pose, metres; "
-                "origin_xy_m is the lower-left corner of the grid"
-            ),
-            "colour": "RGB uint8, mean over the cell",
-            "band_m": self.band_m,
-            "known": (
-                "cells within band_m of the driven path, each with a nonzero colour; the "
-                "others are 0 and not road"
-            ),
-            "files": {"texture": TRUTH_TEXTURE, "road_mask": TRUTH_ROAD_MASK},
-        }
-
-
 @nb.njit(cache=True, parallel=True, error_model="numpy")
 def _raster(
     known: np.ndarray,
@@ -583,24 +537,5 @@ def truth_texture(
 def read_ground_truth(root: Path) -> tuple[GroundLayout, GroundTruthTexture]:
     """The ground layout and truth raster a generated dataset folder ``root`` holds
     (``ground_truth_texture.json``, ``.npy`` and ``ground_truth_road_mask.npy``)."""
-    try:
-        meta = json.loads((root / TRUTH_TEXTURE_META).read_text())
-        rgb = np.load(root / TRUTH_TEXTURE)
-        road = np.load(root / TRUTH_ROAD_MASK)
-    except FileNotFoundError as exc:
-        raise DatasetError("no ground truth texture (not a generated drive with images)",
-                           file=exc.filename) from None  # fmt: skip
-    shape = tuple(meta["shape"])
-    if rgb.shape != (*shape, 3) or road.shape != shape:
-        raise DatasetError(f"truth arrays do not have the shape {shape}", file=root)
-    i0, j0 = meta["cell_index_origin"]
-    grid = GroundTruthTexture(
-        rgb=rgb,
-        road=road.astype(bool),
-        known=rgb.any(axis=2),
-        resolution_m=float(meta["resolution_m"]),
-        i0=int(i0),
-        j0=int(j0),
-        band_m=float(meta["band_m"]),
-    )
+    meta, grid = read_truth_texture(root)
     return GroundLayout.from_json(meta["ground"]), grid

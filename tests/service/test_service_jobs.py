@@ -109,7 +109,7 @@ def _new_job(client: SlamClient, dataset: dict[str, Any], chunk_scans: int = CHU
 
 def _slam(*args: str, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [PYTHON, "-m", "slam_core", *args],
+        [PYTHON, "-m", "slam_cli", *args],
         cwd=REPO,
         env=env,
         capture_output=True,

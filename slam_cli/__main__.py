@@ -1,0 +1,5 @@
+import sys
+
+from slam_cli import main
+
+sys.exit(main())
