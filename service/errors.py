@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import logging
 import re
-import secrets
 from http import HTTPStatus
 from typing import Any
 
@@ -25,8 +24,9 @@ from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
-from starlette.types import ASGIApp, Message, Receive, Scope, Send
+from starlette.types import Message, Receive, Scope, Send
 
+from service.asgi import HttpMiddleware, request_id_of
 from service.settings import Settings
 from service.storage import StorageError
 from service.strict_json import StrictJsonMiddleware
@@ -34,7 +34,6 @@ from slam_core.errors import ArchiveError, DatasetError, ParameterError, SlamErr
 
 log = logging.getLogger("service.errors")
 
-REQUEST_ID_HEADER = "x-request-id"
 REDIS_RETRY_AFTER_S = 5
 
 
@@ -170,18 +169,7 @@ def _describe_errors(app: FastAPI, settings: Settings) -> None:
 
 
 # --- the last resort -----------------------------------------------------------------------
-def request_id_of(scope: Scope) -> str:
-    """The request id set by an outer middleware or the client, else a new one."""
-    state = scope.get("state") or {}
-    if isinstance(state.get("request_id"), str):
-        return str(state["request_id"])
-    for key, value in scope.get("headers", []):
-        if key == REQUEST_ID_HEADER.encode() and 0 < len(value) <= 128 and value.isascii():
-            return value.decode()
-    return secrets.token_hex(8)
-
-
-class CatchAllMiddleware:
+class CatchAllMiddleware(HttpMiddleware):
     """Any exception no handler took becomes a 500 naming a request id; logged once.
 
     Also gives every error answer the one body shape: a plain-text error from a framework
@@ -189,13 +177,7 @@ class CatchAllMiddleware:
     ``{"detail": text}``.
     """
 
-    def __init__(self, app: ASGIApp) -> None:
-        self.app = app
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http":
-            await self.app(scope, receive, send)
-            return
+    async def http(self, scope: Scope, receive: Receive, send: Send) -> None:
         started = False
         held: Message | None = None  # the start of a plain-text error, until its body
         text = b""

@@ -11,13 +11,12 @@ import logging
 import re
 import sys
 import time
-import uuid
 
 import structlog
-from starlette.types import ASGIApp, Message, Receive, Scope, Send
+from starlette.types import Message, Receive, Scope, Send
 
-REQUEST_ID_HEADER = "X-Request-ID"
-_GOOD_ID = re.compile(r"^[A-Za-z0-9._:-]{1,128}$")
+from service.asgi import HttpMiddleware, request_id_of
+
 _JOB_PATH = re.compile(r"^/v1/jobs/([A-Za-z0-9_-]{1,64})")
 log = structlog.get_logger("service.request")
 
@@ -58,19 +57,12 @@ def configure_logging(process: str, level: int = logging.INFO) -> None:
     logging.getLogger("uvicorn.access").disabled = True
 
 
-class RequestIdMiddleware:
+class RequestIdMiddleware(HttpMiddleware):
     """Takes the client's ``X-Request-ID`` (or makes one), binds it to the logs of the
     request, echoes it in the response, and logs the request once it is answered."""
 
-    def __init__(self, app: ASGIApp) -> None:
-        self.app = app
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http":
-            await self.app(scope, receive, send)
-            return
-        given = dict(scope.get("headers") or []).get(b"x-request-id", b"").decode("latin-1")
-        request_id = given if _GOOD_ID.match(given) else uuid.uuid4().hex
+    async def http(self, scope: Scope, receive: Receive, send: Send) -> None:
+        request_id = request_id_of(scope)
         scope.setdefault("state", {})["request_id"] = request_id  # the catch-all names it
         status = 500
         began = time.perf_counter()

@@ -369,34 +369,6 @@ def update_map(
     return dropped
 
 
-@njit(cache=True, nogil=True)
-def bresenham(x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
-    """(L, 2) int64 cells [ix, iy] of the line from (x0, y0) to (x1, y1), both included."""
-    dx = abs(x1 - x0)
-    dy = -abs(y1 - y0)
-    out = np.empty((max(dx, -dy) + 1, 2), dtype=np.int64)
-    sx = 1 if x0 < x1 else -1
-    sy = 1 if y0 < y1 else -1
-    err = dx + dy
-    x = x0
-    y = y0
-    n = 0
-    while True:
-        out[n, 0] = x
-        out[n, 1] = y
-        n += 1
-        if x == x1 and y == y1:
-            break
-        e2 = 2 * err
-        if e2 >= dy:
-            err += dy
-            x += sx
-        if e2 <= dx:
-            err += dx
-            y += sy
-    return out[:n]
-
-
 def set_threads(n: int | None) -> None:
     """Use ``n`` numba threads for the parallel kernels (None: all cores)."""
     numba.set_num_threads(numba.config.NUMBA_NUM_THREADS if n is None else n)  # type: ignore[attr-defined]

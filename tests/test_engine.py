@@ -7,6 +7,8 @@ gyro bias, so dead reckoning drifts and SLAM must beat it.
 
 from __future__ import annotations
 
+import hashlib
+import json
 from pathlib import Path
 from typing import Any
 
@@ -310,3 +312,24 @@ def test_heading_prior_beats_dead_reckoning(world: tuple[SlamInputs, Trajectory]
     dr = _rmse_aligned(inputs.odometry.xy, gt.xy)
     assert slam < 0.4 * dr, (slam, dr)
     assert engine.state_dict()["heading_ref"].shape == (1,)
+
+
+def test_a_checkpoint_written_before_the_engine_split_restores() -> None:
+    """tests/data/engine_state_v1.npz was saved mid-run by the engine of session 3 (one
+    class); restored and run to the end it gives the bytes that engine's uninterrupted run
+    gave (digests in engine_state_v1.json)."""
+    data = Path(__file__).parent / "data"
+    reference = json.loads((data / "engine_state_v1.json").read_text())
+    inputs, _ = make_inputs(**reference["inputs"])
+    params = RunParams(**reference["params"])
+    engine = SlamEngine.restore(inputs, params, data / "engine_state_v1.npz")
+    assert 0 < engine.scans_done < engine.n_scans
+    engine.run()
+    traj, grid, _ = engine.result()
+
+    def digest(a: np.ndarray) -> str:
+        return hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
+
+    assert digest(traj.poses) == reference["poses_sha256"]
+    assert digest(grid.to_dense().log_odds) == reference["log_odds_sha256"]
+    assert digest(engine.particles) == reference["particles_sha256"]

@@ -53,11 +53,27 @@ def test_bad_grid_parameters() -> None:
         TiledGrid(0.2, 48)
 
 
+def bresenham(x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+    """(L, 2) cells of the line from (x0, y0) to (x1, y1), both included: the reference the
+    map update's inlined ray tracing (kernels.py) is checked against."""
+    dx, dy = abs(x1 - x0), -abs(y1 - y0)
+    sx, sy = (1 if x0 < x1 else -1), (1 if y0 < y1 else -1)
+    err, x, y, cells = dx + dy, x0, y0, [(x0, y0)]
+    while (x, y) != (x1, y1):
+        e2 = 2 * err
+        if e2 >= dy:
+            err, x = err + dy, x + sx
+        if e2 <= dx:
+            err, y = err + dx, y + sy
+        cells.append((x, y))
+    return np.array(cells, dtype=np.int64)
+
+
 def test_bresenham_matches_a_dense_line() -> None:
     rng = np.random.default_rng(1)
     for _ in range(200):
         x0, y0, x1, y1 = (int(v) for v in rng.integers(-40, 40, size=4))
-        line = kernels.bresenham(x0, y0, x1, y1)
+        line = bresenham(x0, y0, x1, y1)
         assert line[0].tolist() == [x0, y0] and line[-1].tolist() == [x1, y1]
         steps = np.abs(np.diff(line, axis=0))
         assert np.all(steps.max(axis=1) == 1)  # 8-connected, no repeats, no gaps
@@ -75,7 +91,7 @@ def test_ray_marks_free_cells_and_the_hit() -> None:
     pose = np.array([0.1, 0.1, 0.0])
     end = np.array([[10.1, 3.1]])
     assert _trace(grid, pose, end) == 0
-    line = kernels.bresenham(0, 0, 20, 6)
+    line = bresenham(0, 0, 20, 6)
     values = grid.values_at_cells(line)
     assert np.allclose(values[:-1], -LOG4)
     assert np.isclose(values[-1], LOG4)
@@ -98,7 +114,7 @@ def test_ray_in_any_direction_and_across_negative_tiles() -> None:
     ends = grid.world_to_cell(world)
     origin = grid.world_to_cell(pose[:2])
     for end in ends:
-        line = kernels.bresenham(int(origin[0]), int(origin[1]), int(end[0]), int(end[1]))
+        line = bresenham(int(origin[0]), int(origin[1]), int(end[0]), int(end[1]))
         # The end cell was hit at least once; its value is at least the hit minus any frees
         # of later rays crossing it, so just check cells of the line are known.
         assert np.all(grid.values_at_cells(line) != 0.0)
@@ -110,7 +126,7 @@ def test_log_odds_are_clamped() -> None:
     pose = np.array([0.5, 0.5, 0.0])
     for _ in range(10):
         _trace(grid, pose, np.array([[5.0, 0.0]]), clamp=3.0)
-    line = kernels.bresenham(0, 0, 5, 0)
+    line = bresenham(0, 0, 5, 0)
     values = grid.values_at_cells(line)
     assert np.allclose(values[:-1], -3.0)
     assert np.isclose(values[-1], 3.0)

@@ -10,10 +10,11 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 
@@ -25,6 +26,8 @@ from slam_core.calibration import (
     LidarParams,
 )
 from slam_core.errors import DatasetError
+
+_T = TypeVar("_T")
 
 _NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?|[-+]?(?:inf|nan)", re.IGNORECASE)
 
@@ -311,8 +314,8 @@ def read_calibration(param_dir: Path) -> Calibration:
         if not (param_dir / name).is_file():
             raise DatasetError("missing parameter file", file=param_dir / name)
 
-    def text(name: str) -> str:
-        return _read_text(param_dir / name)
+    def parsed(name: str, parse: Callable[[str, Path], _T]) -> _T:
+        return parse(_read_text(param_dir / name), param_dir / name)
 
     stereo_names = (
         "stereo_param.txt",
@@ -328,30 +331,12 @@ def read_calibration(param_dir: Path) -> Calibration:
         )
     stereo = bool(present)
     return Calibration(
-        encoder=parse_encoder(text("EncoderParameter.txt"), param_dir / "EncoderParameter.txt"),
-        lidar=parse_lidar(text("lidar_param.txt"), param_dir / "lidar_param.txt"),
-        vehicle_to_lidar=parse_extrinsic(
-            text("Vehicle2Lidar.txt"), param_dir / "Vehicle2Lidar.txt"
-        ),
-        vehicle_to_fog=parse_extrinsic(text("Vehicle2FOG.txt"), param_dir / "Vehicle2FOG.txt"),
-        vehicle_to_stereo=(
-            parse_extrinsic(text("Vehicle2Stereo.txt"), param_dir / "Vehicle2Stereo.txt")
-            if stereo
-            else None
-        ),
-        stereo_baseline_m=(
-            parse_stereo_baseline(text("stereo_param.txt"), param_dir / "stereo_param.txt")
-            if stereo
-            else None
-        ),
-        left_camera=(
-            parse_camera(text("left_camera.yaml"), param_dir / "left_camera.yaml")
-            if stereo
-            else None
-        ),
-        right_camera=(
-            parse_camera(text("right_camera.yaml"), param_dir / "right_camera.yaml")
-            if stereo
-            else None
-        ),
+        encoder=parsed("EncoderParameter.txt", parse_encoder),
+        lidar=parsed("lidar_param.txt", parse_lidar),
+        vehicle_to_lidar=parsed("Vehicle2Lidar.txt", parse_extrinsic),
+        vehicle_to_fog=parsed("Vehicle2FOG.txt", parse_extrinsic),
+        vehicle_to_stereo=parsed("Vehicle2Stereo.txt", parse_extrinsic) if stereo else None,
+        stereo_baseline_m=parsed("stereo_param.txt", parse_stereo_baseline) if stereo else None,
+        left_camera=parsed("left_camera.yaml", parse_camera) if stereo else None,
+        right_camera=parsed("right_camera.yaml", parse_camera) if stereo else None,
     )
