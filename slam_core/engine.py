@@ -28,6 +28,11 @@ Per scan ``i`` (odometry pose ``o_i``, the dead-reckoned trajectory at the scan 
 3. the pose estimate (best particle, or weighted mean) is recorded and the scan is traced
    into the map from it; resampling (stratified or systematic) when N_eff < threshold N.
 
+The engine is the driver: the state it advances is a ``FilterState``
+(``slam_core.filter_state``: particles, weights, map, per-scan results, checkpointed by
+iterating its fields) and the scoring of a scan an ``ObservationModel``
+(``slam_core.observation``: offset tables, scratch, the two correlation models).
+
 Public API (used by the worker service): ``SlamEngine(inputs, params)``, ``n_scans``,
 ``scans_done``, ``done``, ``run(max_scans, progress)``, ``state_dict()``,
 ``load_state_dict(d)``, ``save_state(path)``, ``SlamEngine.restore(inputs, params, path)``,
@@ -36,7 +41,6 @@ Public API (used by the worker service): ``SlamEngine(inputs, params)``, ``n_sca
 
 from __future__ import annotations
 
-import json
 import os
 import tempfile
 import time
@@ -47,11 +51,13 @@ from typing import Any
 
 import numpy as np
 
-from slam_core import kernels, likelihood
+from slam_core import kernels
 from slam_core.calibration import Extrinsic
 from slam_core.config import RunParams
 from slam_core.errors import GeometryError, ParameterError, SlamError
+from slam_core.filter_state import STATE_VERSION, FilterState
 from slam_core.grid import TiledGrid
+from slam_core.observation import ObservationModel
 from slam_core.particle_filter import (
     effective_sample_size,
     log_softmax_update,
@@ -61,19 +67,6 @@ from slam_core.particle_filter import (
 )
 from slam_core.se2 import relative_motion
 from slam_core.trajectory import Trajectory
-
-STATE_VERSION = 1
-TIMING_KEYS = ("prediction", "correlation", "weighting", "resampling", "mapping")
-COUNTER_KEYS = (
-    "updates",
-    "resamples",
-    "map_updates",
-    "empty_scans",
-    "stationary_scans",
-    "skipped_updates",
-    "odometry_jumps",
-    "dropped_cells",
-)
 
 
 @dataclass(frozen=True)
@@ -120,29 +113,6 @@ class SlamInputs:
         return np.ascontiguousarray(d_l @ np.asarray(self.lidar_extrinsic.rotation).T)
 
 
-def _offset_tables(params: RunParams) -> tuple[np.ndarray, np.ndarray]:
-    """Yaw offsets (Y,) in rad, 0 first, and the (Y, 2k+1, 2k+1) prior penalty on offsets.
-
-    The prior, ``|d|^2 / (2 sigma^2) + dyaw^2 / (2 sigma_yaw^2)`` for an offset ``d`` in
-    metres and ``dyaw`` in rad, is in correlation units (points): it keeps a flat
-    correlation (a long straight street, a scan with few points) at the predicted pose.
-    """
-    step = np.deg2rad(params.yaw_step_deg)
-    yaws = [0.0]
-    for j in range(1, params.yaw_offsets + 1):
-        yaws += [j * step, -j * step]
-    yaw = np.array(yaws)
-    k = params.offsets_k
-    cells = np.arange(-k, k + 1, dtype=np.float64) * params.resolution
-    dy, dx = np.meshgrid(cells, cells, indexing="ij")
-    prior = np.zeros((len(yaw), 2 * k + 1, 2 * k + 1))
-    if params.offset_sigma is not None:
-        prior += ((dx**2 + dy**2) / (2.0 * params.offset_sigma**2))[None]
-    if params.yaw_sigma_deg is not None:
-        prior += (yaw**2 / (2.0 * np.deg2rad(params.yaw_sigma_deg) ** 2))[:, None, None]
-    return yaw, prior
-
-
 class SlamEngine:
     """Particle-filter SLAM over ``inputs`` with ``params``; see the module docstring."""
 
@@ -158,39 +128,13 @@ class SlamEngine:
         self._directions = inputs.beam_directions()
         self._translation = np.asarray(inputs.lidar_extrinsic.translation, dtype=np.float64)
         self._sensor_xy = np.ascontiguousarray(self._translation[:2])
-        self._yaw_offsets, self._prior = _offset_tables(params)
-        self._yaw_neighbours = likelihood.yaw_neighbours(self._yaw_offsets)
         self._reach = params.max_range + float(np.linalg.norm(self._translation)) + 2.0
-        n = params.particles
-        self._best_score = np.zeros(n)
-        self._best_offset = np.zeros((n, 3), dtype=np.int64)
-        self._scratch = kernels.correlation_scratch(n, params.offsets_k)
-        width = 2 * params.offsets_k + 1
-        n_field = n if params.correlation == "field" else 0
-        self._field_scores = np.zeros((n_field, len(self._yaw_offsets), width, width))
-        self._refined = np.zeros((n, 3))
-        n_pen = n if params.heading_sigma_deg is not None else 0
-        self._yaw_penalty = np.zeros((n_pen, len(self._yaw_offsets)))
-        self._support = np.ones(inputs.ranges.shape[1], dtype=np.int32)
+        self.obs = ObservationModel(params, inputs.ranges.shape[1])
         self._points = np.zeros((inputs.ranges.shape[1], 2), dtype=np.float64)
         self._z_min = -np.inf if params.z_min is None else params.z_min
         self._z_max = np.inf if params.z_max is None else params.z_max
 
-        # --- state (everything below is in state_dict) --------------------------------
-        self.rng = np.random.default_rng(params.seed)
-        self.grid = TiledGrid(params.resolution, params.tile_size)
-        self.particles = np.zeros((n, 3))
-        self.log_weights = np.full(n, -np.log(n))
-        self.poses = np.zeros((len(idx), 3))
-        self.neff = np.full(len(idx), np.nan)
-        self.n_points = np.zeros(len(idx), dtype=np.int32)
-        self.scans_done = 0
-        self.counters = dict.fromkeys(COUNTER_KEYS, 0)
-        self.timings = dict.fromkeys(TIMING_KEYS, 0.0)
-        self._last_rate = np.zeros(3)  # last good odometry velocity (m/s, m/s, rad/s)
-        self._since_update = np.zeros(2)  # distance (m) and turn (rad) since last update
-        # heading prior: reference (estimate yaw - odometry yaw), a leaky average (rad)
-        self._heading_ref = np.zeros(1)
+        self.state = FilterState.initial(params, len(idx))  # all that state_dict holds
         self._still = False  # scratch: the current scan's odometry did not move
 
     # --- progress ----------------------------------------------------------------------
@@ -201,7 +145,24 @@ class SlamEngine:
 
     @property
     def done(self) -> bool:
-        return self.scans_done >= self.n_scans
+        return self.state.scans_done >= self.n_scans
+
+    # The parts of the state the stages read (the rest through ``state``).
+    @property
+    def scans_done(self) -> int:
+        return self.state.scans_done
+
+    @property
+    def particles(self) -> np.ndarray:
+        return self.state.particles
+
+    @property
+    def poses(self) -> np.ndarray:
+        return self.state.poses
+
+    @property
+    def grid(self) -> TiledGrid:
+        return self.state.grid
 
     def run(
         self, max_scans: int | None = None, progress: Callable[[int], None] | None = None
@@ -212,17 +173,21 @@ class SlamEngine:
         """
         if max_scans is not None and max_scans < 0:
             raise ParameterError(f"max_scans must be >= 0, got {max_scans}")
-        end = self.n_scans if max_scans is None else min(self.n_scans, self.scans_done + max_scans)
-        start = self.scans_done
+        end = (
+            self.n_scans
+            if max_scans is None
+            else min(self.n_scans, self.state.scans_done + max_scans)
+        )
+        start = self.state.scans_done
         reported = start
         for i in range(start, end):
             self._step(i)
-            self.scans_done = i + 1
-            if progress is not None and self.scans_done - reported >= 256:
-                progress(self.scans_done - reported)
-                reported = self.scans_done
-        if progress is not None and self.scans_done > reported:
-            progress(self.scans_done - reported)
+            self.state.scans_done = i + 1
+            if progress is not None and self.state.scans_done - reported >= 256:
+                progress(self.state.scans_done - reported)
+                reported = self.state.scans_done
+        if progress is not None and self.state.scans_done > reported:
+            progress(self.state.scans_done - reported)
         return end - start
 
     # --- one scan ----------------------------------------------------------------------
@@ -230,12 +195,12 @@ class SlamEngine:
         p = self.params
         t0 = time.perf_counter()
         if i == 0:
-            self.particles[:] = self._odo[0]
-            self._since_update[:] = np.inf  # the first scan always builds the map
+            self.state.particles[:] = self._odo[0]
+            self.state.since_update[:] = np.inf  # the first scan always builds the map
         else:
             inc = self._odometry_increment(i)
             self._still = bool(np.hypot(inc[0], inc[1]) < 1e-4 and abs(inc[2]) < 1e-5)
-            self._since_update += (np.hypot(inc[0], inc[1]), abs(inc[2]))
+            self.state.since_update += (np.hypot(inc[0], inc[1]), abs(inc[2]))
             sigma = motion_noise_sigma(
                 inc,
                 p.noise_xy_frac,
@@ -244,9 +209,9 @@ class SlamEngine:
                 p.noise_xy_floor,
                 p.noise_yaw_floor,
             )
-            self.particles = predict(self.particles, inc, sigma, self.rng)
+            self.state.particles = predict(self.state.particles, inc, sigma, self.state.rng)
         t1 = time.perf_counter()
-        self.timings["prediction"] += t1 - t0
+        self.state.timings["prediction"] += t1 - t0
 
         ranges = self.inputs.ranges[self._scan_index[i]]
         n_pts = kernels.scan_points_2d(
@@ -259,41 +224,41 @@ class SlamEngine:
             self._z_max,
             self._points,
         )
-        self.n_points[i] = n_pts
+        self.state.n_points[i] = n_pts
         if i > 0 and self._still:
-            self.counters["stationary_scans"] += 1
-        moved = self._since_update[0] >= p.update_distance or (
-            self._since_update[1] >= p.update_yaw
+            self.state.counters["stationary_scans"] += 1
+        moved = self.state.since_update[0] >= p.update_distance or (
+            self.state.since_update[1] >= p.update_yaw
         )
         if not moved:
-            self.counters["skipped_updates"] += 1
-            self.poses[i] = self._estimate()
+            self.state.counters["skipped_updates"] += 1
+            self.state.poses[i] = self._estimate()
             return
         if n_pts < p.min_points:
-            self.counters["empty_scans"] += 1
-            self.poses[i] = self._estimate()
+            self.state.counters["empty_scans"] += 1
+            self.state.poses[i] = self._estimate()
             return
         points = self._points[:n_pts]
-        if self.grid.n_tiles > 0:
+        if self.state.grid.n_tiles > 0:
             self._correlation_update(points, i)
         pose = self._estimate()
-        self.poses[i] = pose
-        if self.grid.n_tiles > 0:
+        self.state.poses[i] = pose
+        if self.state.grid.n_tiles > 0:
             t2 = time.perf_counter()
-            if self.neff[i] < p.neff_threshold * p.particles:
-                idx = resample_indices(np.exp(self.log_weights), p.resampling, self.rng)
-                self.particles = self.particles[idx]
-                self.log_weights = np.full(p.particles, -np.log(p.particles))
-                self.counters["resamples"] += 1
-            self.timings["resampling"] += time.perf_counter() - t2
+            if self.state.neff[i] < p.neff_threshold * p.particles:
+                idx = resample_indices(np.exp(self.state.log_weights), p.resampling, self.state.rng)
+                self.state.particles = self.state.particles[idx]
+                self.state.log_weights = np.full(p.particles, -np.log(p.particles))
+                self.state.counters["resamples"] += 1
+            self.state.timings["resampling"] += time.perf_counter() - t2
         t3 = time.perf_counter()
         self._map_scan(pose, points)
         if p.heading_sigma_deg is not None:
-            gain = 1.0 - np.exp(-min(self._since_update[0], 1e6) / p.heading_distance)
+            gain = 1.0 - np.exp(-min(self.state.since_update[0], 1e6) / p.heading_distance)
             off = float(np.angle(np.exp(1j * (pose[2] - self._odo[i, 2]))))
-            self._heading_ref[0] += gain * (off - self._heading_ref[0])
-        self._since_update[:] = 0.0
-        self.timings["mapping"] += time.perf_counter() - t3
+            self.state.heading_ref[0] += gain * (off - self.state.heading_ref[0])
+        self.state.since_update[:] = 0.0
+        self.state.timings["mapping"] += time.perf_counter() - t3
 
     def _odometry_increment(self, i: int) -> np.ndarray:
         p = self.params
@@ -301,112 +266,49 @@ class SlamEngine:
         dt = float(self._scan_t[i] - self._scan_t[i - 1]) * 1e-9
         speed = np.hypot(inc[0], inc[1]) / dt
         if not (speed <= p.max_speed and abs(inc[2]) / dt <= p.max_yaw_rate):
-            self.counters["odometry_jumps"] += 1
-            return self._last_rate * dt
-        self._last_rate = inc / dt
+            self.state.counters["odometry_jumps"] += 1
+            return self.state.last_rate * dt
+        self.state.last_rate = inc / dt
         return inc
 
     def _correlation_update(self, points: np.ndarray, i: int) -> None:
         p = self.params
-        g = self.grid
+        state = self.state
         t0 = time.perf_counter()
-        support = self._support[: points.shape[0]]
-        if p.correlation in ("known", "field"):
-            ref = self._estimate()
-            kernels.support_mask(
-                ref, points, g.resolution, g.shift, g.table, g.ty0, g.tx0, g.pool, support
-            )
-        else:
-            support[:] = 1
+        support = self.obs.supported(self._estimate(), points, state.grid)
         if p.heading_sigma_deg is not None:
             err = np.angle(
-                np.exp(1j * (self.particles[:, 2] - self._odo[i, 2] - self._heading_ref[0]))
+                np.exp(1j * (state.particles[:, 2] - self._odo[i, 2] - state.heading_ref[0]))
             )
-            sig = np.deg2rad(p.heading_sigma_deg)
-            self._yaw_penalty[:] = (err[:, None] + self._yaw_offsets[None, :]) ** 2 / (2.0 * sig**2)
-        if p.correlation == "field":
-            self._correlate_field(points, support)
-            t1 = time.perf_counter()
-            if p.move_to_best:
-                self.particles += self._refined
-        else:
-            kernels.correlate(
-                self.particles,
-                points,
-                self._yaw_offsets,
-                p.offsets_k,
-                g.resolution,
-                g.shift,
-                g.table,
-                g.ty0,
-                g.tx0,
-                g.pool,
-                self._prior,
-                support,
-                self._best_score,
-                self._best_offset,
-                self._scratch,
-                self._yaw_penalty,
-            )
-            t1 = time.perf_counter()
-            if p.move_to_best:
-                self.particles[:, :2] += self._best_offset[:, :2] * g.resolution
-                self.particles[:, 2] += self._yaw_offsets[self._best_offset[:, 2]]
-        log_softmax_update(self.log_weights, self._best_score, p.temperature)
-        self.neff[i] = effective_sample_size(np.exp(self.log_weights))
-        self.counters["updates"] += 1
-        self.timings["correlation"] += t1 - t0
-        self.timings["weighting"] += time.perf_counter() - t1
-
-    def _correlate_field(self, points: np.ndarray, support: np.ndarray) -> None:
-        """``likelihood.correlate_field`` on the window of the map this scan can reach."""
-        p = self.params
-        g = self.grid
-        reach = float(np.sqrt((points**2).sum(axis=1).max())) if points.shape[0] else 0.0
-        pad = p.offsets_k + 3  # cells: the offsets plus the bilinear neighbour
-        lo = np.floor((self.particles[:, :2].min(axis=0) - reach) / g.resolution) - pad
-        hi = np.ceil((self.particles[:, :2].max(axis=0) + reach) / g.resolution) + pad
-        window = likelihood.field_window(
-            (g.shift, g.table, g.ty0, g.tx0, g.pool),
-            (int(lo[0]), int(lo[1]), int(hi[0]) + 1, int(hi[1]) + 1),
-            g.resolution,
-            p.field_sigma,
-        )
-        likelihood.correlate_field(
-            self.particles,
-            points,
-            support,
-            self._yaw_offsets,
-            self._yaw_neighbours,
-            p.offsets_k,
-            g.resolution,
-            window.field,
-            window.ix0,
-            window.iy0,
-            self._prior,
-            self._yaw_penalty,
-            self._field_scores,
-            self._best_score,
-            self._best_offset,
-            self._refined,
-        )
+            self.obs.penalise_heading(err, p.heading_sigma_deg)
+        self.obs.correlate(state.particles, points, support, state.grid)
+        t1 = time.perf_counter()
+        if p.move_to_best:
+            self.obs.move_to_best(state.particles, state.grid.resolution)
+        log_softmax_update(state.log_weights, self.obs.best_score, p.temperature)
+        state.neff[i] = effective_sample_size(np.exp(state.log_weights))
+        state.counters["updates"] += 1
+        state.timings["correlation"] += t1 - t0
+        state.timings["weighting"] += time.perf_counter() - t1
 
     def _estimate(self) -> np.ndarray:
         """(3,) pose estimate: best particle, or weighted mean (circular mean of yaw)."""
         if self.params.map_update_from == "best":
-            return self.particles[int(np.argmax(self.log_weights))].copy()
-        w = np.exp(self.log_weights)
+            return self.state.particles[int(np.argmax(self.state.log_weights))].copy()
+        w = np.exp(self.state.log_weights)
         w /= w.sum()
-        ref = self.particles[int(np.argmax(w)), 2]
-        dyaw = np.angle(np.exp(1j * (self.particles[:, 2] - ref)))
-        return np.array([w @ self.particles[:, 0], w @ self.particles[:, 1], ref + float(w @ dyaw)])
+        ref = self.state.particles[int(np.argmax(w)), 2]
+        dyaw = np.angle(np.exp(1j * (self.state.particles[:, 2] - ref)))
+        return np.array(
+            [w @ self.state.particles[:, 0], w @ self.state.particles[:, 1], ref + float(w @ dyaw)]
+        )
 
     def _map_scan(self, pose: np.ndarray, points: np.ndarray) -> None:
         p = self.params
-        g = self.grid
+        g = self.state.grid
         r = self._reach
         g.reserve(pose[0] - r, pose[1] - r, pose[0] + r, pose[1] + r)
-        self.counters["dropped_cells"] += kernels.update_map(
+        self.state.counters["dropped_cells"] += kernels.update_map(
             pose,
             points,
             self._sensor_xy,
@@ -421,49 +323,49 @@ class SlamEngine:
             p.log_odds_free,
             p.log_odds_clamp,
         )
-        self.counters["map_updates"] += 1
+        self.state.counters["map_updates"] += 1
 
     # --- results -----------------------------------------------------------------------
     def processed_ranges(self) -> np.ndarray:
         """(n, B) ranges of the scans processed so far (after stride)."""
-        return self.inputs.ranges[self._scan_index[: self.scans_done]]
+        return self.inputs.ranges[self._scan_index[: self.state.scans_done]]
 
     def trajectory(self) -> Trajectory:
         """Poses of the scans processed so far (scan stamps)."""
-        n = self.scans_done
-        return Trajectory(self._scan_t[:n].copy(), self.poses[:n].copy())
+        n = self.state.scans_done
+        return Trajectory(self._scan_t[:n].copy(), self.state.poses[:n].copy())
 
     def odometry_at_scans(self) -> Trajectory:
         """The odometry interpolated at the processed scans' stamps."""
-        n = self.scans_done
+        n = self.state.scans_done
         return Trajectory(self._scan_t[:n].copy(), self._odo[:n].copy())
 
     def stats(self) -> dict[str, Any]:
         """Counters, N_eff statistics and time per stage (s)."""
-        neff = self.neff[: self.scans_done]
+        neff = self.state.neff[: self.state.scans_done]
         neff = neff[np.isfinite(neff)]
         out: dict[str, Any] = {
             "scans": self.n_scans,
-            "scans_done": self.scans_done,
-            **{k: int(v) for k, v in self.counters.items()},
+            "scans_done": self.state.scans_done,
+            **{k: int(v) for k, v in self.state.counters.items()},
             "neff": {
                 "mean": float(neff.mean()) if neff.size else None,
                 "min": float(neff.min()) if neff.size else None,
                 "median": float(np.median(neff)) if neff.size else None,
                 "p05": float(np.percentile(neff, 5)) if neff.size else None,
             },
-            "timings_s": {k: float(v) for k, v in self.timings.items()},
-            "map_tiles": self.grid.n_tiles,
-            "map_bytes": self.grid.memory_bytes,
-            "points_per_scan_mean": float(self.n_points[: self.scans_done].mean())
-            if self.scans_done
+            "timings_s": {k: float(v) for k, v in self.state.timings.items()},
+            "map_tiles": self.state.grid.n_tiles,
+            "map_bytes": self.state.grid.memory_bytes,
+            "points_per_scan_mean": float(self.state.n_points[: self.state.scans_done].mean())
+            if self.state.scans_done
             else 0.0,
         }
         return out
 
     def result(self) -> tuple[Trajectory, TiledGrid, dict[str, Any]]:
         """(trajectory so far, the grid, stats dict)."""
-        return self.trajectory(), self.grid, self.stats()
+        return self.trajectory(), self.state.grid, self.stats()
 
     # --- state -------------------------------------------------------------------------
     def _fingerprint(self) -> np.ndarray:
@@ -479,20 +381,8 @@ class SlamEngine:
             "version": np.array(STATE_VERSION, dtype=np.int64),
             "params_json": np.array(self.params.model_dump_json()),
             "fingerprint": self._fingerprint(),
-            "rng_state": np.array(json.dumps(self.rng.bit_generator.state)),
-            "particles": self.particles.copy(),
-            "log_weights": self.log_weights.copy(),
-            "poses": self.poses[: self.scans_done].copy(),
-            "neff": self.neff[: self.scans_done].copy(),
-            "n_points": self.n_points[: self.scans_done].copy(),
-            "scans_done": np.array(self.scans_done, dtype=np.int64),
-            "counters": np.array([self.counters[k] for k in COUNTER_KEYS], dtype=np.int64),
-            "timings": np.array([self.timings[k] for k in TIMING_KEYS]),
-            "last_rate": self._last_rate.copy(),
-            "since_update": self._since_update.copy(),
-            "heading_ref": self._heading_ref.copy(),
         }
-        d.update(self.grid.state_dict())
+        d.update(self.state.state_dict())
         return d
 
     def load_state_dict(self, d: dict[str, np.ndarray]) -> None:
@@ -505,27 +395,9 @@ class SlamEngine:
         if not np.array_equal(d["fingerprint"], self._fingerprint()):
             raise SlamError("engine state was saved for different inputs (scan stamps differ)")
         n = int(d["scans_done"])
-        if not 0 <= n <= self.n_scans or d["particles"].shape != self.particles.shape:
+        if not 0 <= n <= self.n_scans or d["particles"].shape != self.state.particles.shape:
             raise SlamError("engine state is inconsistent with its inputs")
-        self.rng.bit_generator.state = json.loads(str(d["rng_state"]))
-        self.particles = np.array(d["particles"], dtype=np.float64)
-        self.log_weights = np.array(d["log_weights"], dtype=np.float64)
-        self.poses[:] = 0.0
-        self.poses[:n] = d["poses"]
-        self.neff[:] = np.nan
-        self.neff[:n] = d["neff"]
-        self.n_points[:] = 0
-        self.n_points[:n] = d["n_points"]
-        self.scans_done = n
-        self.counters = {k: int(v) for k, v in zip(COUNTER_KEYS, d["counters"], strict=True)}
-        self.timings = {k: float(v) for k, v in zip(TIMING_KEYS, d["timings"], strict=True)}
-        self._last_rate = np.array(d["last_rate"], dtype=np.float64)
-        self._since_update = np.array(d["since_update"], dtype=np.float64)
-        if "heading_ref" in d:
-            self._heading_ref = np.array(d["heading_ref"], dtype=np.float64)
-        else:
-            self._heading_ref = np.zeros(1)
-        self.grid = TiledGrid.from_state_dict(d)
+        self.state.load(d)
 
     def save_state(self, path: str | Path) -> Path:
         """Write the state to ``path`` (.npz) atomically: temp file, fsync, rename."""
