@@ -28,6 +28,7 @@ from slam_core.io.tum import read_tum, write_tum
 from slam_core.metrics import relative_pose_error_if_long, trajectory_error
 from slam_core.motion import odometry_of
 from slam_core.odometry import DriftModel
+from slam_core.plotting import plot_paths
 from slam_core.profiles import dataset_profile
 from slam_core.synth.options import add_drive_arguments
 
@@ -234,7 +235,6 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 
 def cmd_deadreckon(args: argparse.Namespace) -> int:
-    from slam_core.plotting import plot_paths  # deferred: matplotlib takes a second to load
 
     ds = open_dataset(args.dataset)
     odometry = odometry_of(ds)

@@ -13,6 +13,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from slam_core.errors import ParameterError
+from slam_core.particle_filter import ResamplingMethod
 from slam_core.texture import TextureParams
 
 LOG4 = math.log(4.0)
@@ -131,7 +132,7 @@ class RunParams(BaseModel):
     neff_threshold: float = Field(
         0.2, gt=0.0, le=1.0, description="Resample when N_eff < this fraction of N (paper: 0.2)."
     )
-    resampling: Literal["stratified", "systematic"] = "stratified"
+    resampling: ResamplingMethod = "stratified"
     map_update_from: Literal["best", "mean"] = Field(
         "mean", description="Pose the map and trajectory follow: best particle (paper) or mean."
     )

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
+import imageio_ffmpeg
 import numpy as np
 
 from slam_core.errors import SlamError
@@ -106,8 +107,6 @@ def write_png(path: Path, rgb: np.ndarray) -> None:
 
 
 def _ffmpeg() -> str:
-    import imageio_ffmpeg
-
     return str(imageio_ffmpeg.get_ffmpeg_exe())
 
 

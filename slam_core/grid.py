@@ -78,6 +78,12 @@ class TiledGrid:
         """Bytes held by the pool and the table."""
         return int(self.pool.nbytes + self.table.nbytes)
 
+    def kernel_args(self) -> tuple[float, int, np.ndarray, int, int, np.ndarray]:
+        """``(resolution, shift, table, ty0, tx0, pool)``: the map as the compiled kernels
+        read it (``kernels.correlate``, ``support_mask``, ``likelihood.field_window``); taken
+        afresh for each call, since ``reserve`` replaces the table and the pool."""
+        return (self.resolution, self.shift, self.table, self.ty0, self.tx0, self.pool)
+
     # --- growth ----------------------------------------------------------------------
     def reserve(self, x_min: float, y_min: float, x_max: float, y_max: float) -> None:
         """Make every cell of the world box writable by ``kernels.update_map``.

@@ -184,6 +184,7 @@ def support_mask(
     return n
 
 
+# Over 80 lines on purpose: one compiled loop nest; split, numba would call per point.
 @njit(cache=True, parallel=True, nogil=True)
 def correlate(
     particles: np.ndarray,
@@ -278,6 +279,7 @@ def correlate(
         best_offset[n, 2] = bj
 
 
+# Over 80 lines on purpose: one compiled loop nest; split, numba would call per point.
 @njit(cache=True, nogil=True)
 def update_map(
     pose: np.ndarray,

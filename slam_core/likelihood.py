@@ -107,6 +107,7 @@ def field_window(
     return FieldWindow(field, ix0, iy0)
 
 
+# Over 80 lines on purpose: one compiled loop nest; split, numba would call per point.
 @njit(cache=True, parallel=True, nogil=True)
 def correlate_field(
     particles: np.ndarray,

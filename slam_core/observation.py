@@ -66,12 +66,9 @@ class ObservationModel:
     def supported(self, ref: np.ndarray, points: np.ndarray, grid: TiledGrid) -> np.ndarray:
         """(P,) int32 mask of the (P, 2) vehicle-frame ``points`` that count: those on known
         cells seen from the (3,) estimate ``ref`` ('known', 'field'), else all."""
-        g = grid
         support = self.support[: points.shape[0]]
         if self.params.correlation in ("known", "field"):
-            kernels.support_mask(
-                ref, points, g.resolution, g.shift, g.table, g.ty0, g.tx0, g.pool, support
-            )
+            kernels.support_mask(ref, points, *grid.kernel_args(), support)
         else:
             support[:] = 1
         return support
@@ -87,7 +84,6 @@ class ObservationModel:
     ) -> None:
         """Best score and offset of every (N, 3) particle for the (P, 2) ``points``."""
         p = self.params
-        g = grid
         if p.correlation == "field":
             self._correlate_field(particles, points, support, grid)
         else:
@@ -96,12 +92,7 @@ class ObservationModel:
                 points,
                 self.yaw_offsets,
                 p.offsets_k,
-                g.resolution,
-                g.shift,
-                g.table,
-                g.ty0,
-                g.tx0,
-                g.pool,
+                *grid.kernel_args(),
                 self.prior,
                 support,
                 self.best_score,

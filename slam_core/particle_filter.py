@@ -6,6 +6,7 @@ randomness comes from the ``np.random.Generator`` passed in.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Literal
 
 import numpy as np
@@ -78,9 +79,32 @@ def effective_sample_size(weights: np.ndarray) -> float:
     return float(1.0 / np.sum(np.square(weights)))
 
 
+# The resampling methods, by name: each gives the (N,) increasing draws in [0, 1) that pick
+# the particles from the weights' cumulative sum. ``RunParams.resampling`` offers exactly
+# these (``ResamplingMethod``; tests/test_filter.py keeps the two in step): a new method is
+# a function and its two entries here.
+ResamplingMethod = Literal["stratified", "systematic"]
+
+
+def _stratified_draws(n: int, rng: np.random.Generator) -> np.ndarray:
+    """One uniform draw in each of the N strata [i/N, (i+1)/N)."""
+    return (np.arange(n) + rng.random(n)) / n
+
+
+def _systematic_draws(n: int, rng: np.random.Generator) -> np.ndarray:
+    """One uniform draw shared by all N strata."""
+    return (np.arange(n) + rng.random()) / n
+
+
+RESAMPLING: dict[str, Callable[[int, np.random.Generator], np.ndarray]] = {
+    "stratified": _stratified_draws,
+    "systematic": _systematic_draws,
+}
+
+
 def resample_indices(
     weights: np.ndarray,
-    method: Literal["stratified", "systematic"],
+    method: ResamplingMethod,
     rng: np.random.Generator,
 ) -> np.ndarray:
     """(N,) int64 indices of the particles drawn in proportion to (N,) normalised weights.
@@ -91,12 +115,10 @@ def resample_indices(
     (systematic: exactly one of the two).
     """
     n = weights.shape[0]
-    if method == "stratified":
-        u = (np.arange(n) + rng.random(n)) / n
-    elif method == "systematic":
-        u = (np.arange(n) + rng.random()) / n
-    else:
+    draws = RESAMPLING.get(method)
+    if draws is None:
         raise ParameterError(f"unknown resampling method {method!r}")
+    u = draws(n, rng)
     cdf = np.cumsum(weights)
     cdf[-1] = 1.0  # guard the last stratum against rounding
     return np.searchsorted(cdf, u, side="right").astype(np.int64)

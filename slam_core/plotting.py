@@ -9,6 +9,7 @@ from slam_core.trajectory import Trajectory
 
 def plot_paths(path: Path, trajectories: dict[str, Trajectory], title: str = "") -> None:
     """Save a PNG of one or more planar paths, equal axes, start and end marked."""
+    # deferred: matplotlib takes about a second to load and only this plot needs it
     import matplotlib
 
     matplotlib.use("Agg")

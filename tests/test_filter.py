@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+from typing import get_args
+
 import numpy as np
 import pytest
 
 from slam_core.config import RunParams
 from slam_core.errors import ParameterError
 from slam_core.particle_filter import (
+    RESAMPLING,
+    ResamplingMethod,
     effective_sample_size,
     log_softmax_update,
     motion_noise_sigma,
@@ -124,3 +128,15 @@ def test_run_params_consistency_and_defaults() -> None:
     assert p.min_range == 2.0 and p.max_range == 75.0  # the paper's range filter
     assert p.neff_threshold == 0.2 and p.offsets_k == 4  # paper: 20 % of N, 9 x 9
     assert RunParams.model_validate_json(p.model_dump_json()) == p
+
+
+def test_every_resampling_method_is_offered_and_implemented() -> None:
+    """RunParams.resampling takes exactly the methods particle_filter.RESAMPLING holds."""
+    assert set(get_args(ResamplingMethod)) == set(RESAMPLING)
+    assert set(get_args(RunParams.model_fields["resampling"].annotation)) == set(RESAMPLING)
+    rng = np.random.default_rng(4)
+    weights = rng.dirichlet(np.ones(50))
+    for method in RESAMPLING:
+        idx = resample_indices(weights, method, rng)  # type: ignore[arg-type]
+        counts = np.bincount(idx, minlength=50)
+        assert counts.sum() == 50 and np.all(np.abs(counts - 50 * weights) < 2.0), method

@@ -162,6 +162,30 @@ def _is_float(text: str) -> bool:
     return True
 
 
+def _laser_fields(
+    cur: _Line, kind: str
+) -> tuple[float, float, float, np.ndarray, np.ndarray, np.ndarray]:
+    """The fields of a FLASER or ROBOTLASER1 line up to its timestamp: first beam angle,
+    beam step (rad), range limit (m), the ranges, the laser pose and the odometry pose."""
+    if kind == "FLASER":
+        n = cur.count("num_readings")
+        ranges = cur.floats(n, "range readings")
+        start, step, limit = -np.pi / 2, np.pi / n, FLASER_DEFAULT_MAX_RANGE
+        pose = cur.floats(3, "x y theta")
+        odo = cur.floats(3, "odom_x odom_y odom_theta")
+        return start, step, limit, ranges, pose, odo
+    cur.floats(1, "laser_type")
+    start, _fov, step, limit = cur.floats(4, "start_angle fov resolution max_range")
+    cur.floats(2, "accuracy remission_mode")
+    n = cur.count("num_readings")
+    ranges = cur.floats(n, "range readings")
+    cur.floats(cur.count("num_remissions"), "remission values")
+    pose = cur.floats(3, "laser_pose x y theta")
+    odo = cur.floats(3, "robot_pose x y theta")
+    cur.floats(5, "tv rv forward_safety side_safety turn_axis")
+    return float(start), float(step), float(limit), ranges, pose, odo
+
+
 def read_carmen(path: str | Path, max_range: float | None = None) -> CarmenLog:
     """Read a CARMEN log. ``max_range`` overrides the message's (or FLASER's default) limit."""
     path = Path(path)
@@ -197,22 +221,8 @@ def read_carmen(path: str | Path, max_range: float | None = None) -> CarmenLog:
                 odom_t.append(t_ns)
                 odom_poses.append(pose)
         elif kind in ("FLASER", "ROBOTLASER1"):
-            if kind == "FLASER":
-                n = cur.count("num_readings")
-                ranges = cur.floats(n, "range readings")
-                start, step, limit = -np.pi / 2, np.pi / n, FLASER_DEFAULT_MAX_RANGE
-                pose = cur.floats(3, "x y theta")
-                odo = cur.floats(3, "odom_x odom_y odom_theta")
-            else:
-                cur.floats(1, "laser_type")
-                start, _fov, step, limit = cur.floats(4, "start_angle fov resolution max_range")
-                cur.floats(2, "accuracy remission_mode")
-                n = cur.count("num_readings")
-                ranges = cur.floats(n, "range readings")
-                cur.floats(cur.count("num_remissions"), "remission values")
-                pose = cur.floats(3, "laser_pose x y theta")
-                odo = cur.floats(3, "robot_pose x y theta")
-                cur.floats(5, "tv rv forward_safety side_safety turn_axis")
+            start, step, limit, ranges, pose, odo = _laser_fields(cur, kind)
+            n = ranges.shape[0]
             t = cur.floats(1, "timestamp")[0]
             if n < 2:
                 raise cur.error(f"a scan needs at least 2 readings, found {n}", "num_readings")

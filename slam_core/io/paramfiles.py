@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TypeVar
 
+import cv2
 import numpy as np
 
 from slam_core.calibration import (
@@ -209,8 +210,6 @@ class _CameraFile:
     """
 
     def __init__(self, text: str, file: str | Path) -> None:
-        import cv2
-
         self.file = file
         with self._guard(None):
             self.storage = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)

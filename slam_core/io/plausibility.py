@@ -11,6 +11,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from slam_core.calibration import CameraModel
@@ -84,8 +85,6 @@ def _png_size(path: Path) -> tuple[int, int]:
 
 def check_images(paths: Sequence[Path], camera: CameraModel | None) -> None:
     """Every image a PNG of the calibrated size (from its header); the first one decodes."""
-    import cv2
-
     for path in paths:
         width, height = _png_size(path)
         if camera is not None and (width, height) != (camera.width, camera.height):

@@ -238,6 +238,8 @@ class SynthConfig:
     stereo_truth_resolution_m: float = 0.1  # cell of ground_truth_texture.npy
     stereo_truth_band_m: float = 25.0  # truth cells within this distance of the path
 
+    # Over 80 lines: one check per field, each with its own message (a flat list reads
+    # better than grouping the checks into helpers).
     def __post_init__(self) -> None:
         def need(ok: bool, message: str) -> None:
             if not ok:

@@ -20,6 +20,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from slam_core.calibration import Calibration
 from slam_core.errors import ParameterError
@@ -138,6 +139,8 @@ def _draw_truth(rng: np.random.Generator, config: SynthConfig) -> TrueSensorPara
     )
 
 
+# Over 80 lines: the generator's stages in their order, each a few calls, timed and
+# recorded in synth.json; it is a tool above the core (byte-for-byte output is tested).
 def generate_drive(
     out: Path,
     duration_s: float,
@@ -403,6 +406,4 @@ def _maybe_tqdm(
 ) -> Any:
     if not progress:
         return items
-    from tqdm import tqdm
-
     return tqdm(items, desc=desc, unit=unit)

@@ -279,6 +279,8 @@ def _painted_area(
     return 0.85 * cover, colour
 
 
+# Over 80 lines on purpose: the layers of the ground pattern in precedence order, one
+# compiled function evaluated per pixel (a call per layer would cost per pixel).
 @nb.njit(cache=True, error_model="numpy")
 def ground_rgb(
     x: float,
