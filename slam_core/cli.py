@@ -361,7 +361,7 @@ traceback); 130 interrupted."""
 def build_parser(extra_commands: Sequence[AddCommands] = ()) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="slam",
-        description=__doc__,
+        description="Particle-filter SLAM on driving logs.",
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

@@ -90,3 +90,21 @@ def test_an_upward_import_or_a_cycle_breaks_a_contract(
     assert result.returncode != 0
     broken = [line for line in result.stdout.splitlines() if line.endswith("BROKEN")]
     assert any(line.startswith(contract) for line in broken), result.stdout
+
+
+def test_the_slam_entry_point_above_both_has_the_client_commands() -> None:
+    """``slam`` (slam_cli) offers the core's and the client's commands; the core's own
+    command line (``python -m slam_core``) only its own, since it cannot import the client."""
+
+    def commands(module: str) -> str:
+        out = subprocess.run(
+            [sys.executable, "-m", module, "--help"], capture_output=True, text=True, cwd=REPO
+        )
+        assert out.returncode == 0, out.stderr
+        return out.stdout
+
+    full, core = commands("slam_cli"), commands("slam_core")
+    for name in ("synth", "info", "run", "eval", "convert"):
+        assert f"    {name} " in full and f"    {name} " in core
+    for name in ("submit", "jobs", "status", "download"):
+        assert f"    {name} " in full and f"    {name} " not in core

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
 
-from fastapi import APIRouter, HTTPException, Query, Request, Response, status
+from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response, status
 from fastapi import Path as PathParam
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
@@ -59,6 +60,32 @@ _ERRORS: dict[int | str, dict[str, Any]] = {
     422: {"model": Message},
     429: {"model": Message, "description": "Quota or ingest capacity reached"},
 }
+
+
+@dataclass(frozen=True)
+class UploadContext:
+    """What the upload endpoints work with: the caller, the settings and the stores."""
+
+    owner: str
+    settings: Settings
+    storage: Storage
+    uploads: UploadStore
+    datasets: DatasetStore
+    ingester: Ingester
+
+
+def _upload_context(
+    owner: CurrentOwner,
+    settings: SettingsDep,
+    storage: StorageDep,
+    uploads: UploadStoreDep,
+    datasets: DatasetStoreDep,
+    ingester: IngesterDep,
+) -> UploadContext:
+    return UploadContext(owner, settings, storage, uploads, datasets, ingester)
+
+
+UploadContextDep = Annotated[UploadContext, Depends(_upload_context)]
 
 
 def _declared_length(request: Request) -> int | None:
@@ -113,28 +140,19 @@ def _owned_dataset(datasets: DatasetStore, dataset_id: str, owner: str) -> dict[
 
 
 async def _ingest(
-    archive: Path,
-    *,
-    owner: str,
-    name: str,
-    sha256: str,
-    size: int,
-    settings: Settings,
-    storage: Storage,
-    datasets: DatasetStore,
-    ingester: Ingester,
+    ctx: UploadContext, archive: Path, *, name: str, sha256: str, size: int
 ) -> DatasetPublic:
     record = await run_in_threadpool(
         ingest_upload,
         upload=archive,
-        owner=owner,
+        owner=ctx.owner,
         name=name,
         sha256=sha256,
         size=size,
-        settings=settings,
-        storage=storage,
-        datasets=datasets,
-        validator=ingester.validator,
+        settings=ctx.settings,
+        storage=ctx.storage,
+        datasets=ctx.datasets,
+        validator=ctx.ingester.validator,
     )
     return _public_dataset(record)
 
@@ -156,15 +174,10 @@ def _busy(settings: Settings) -> HTTPException:
     summary="Upload a dataset archive in one streamed request",
 )
 async def upload_dataset(
-    request: Request,
-    owner: CurrentOwner,
-    settings: SettingsDep,
-    storage: StorageDep,
-    datasets: DatasetStoreDep,
-    uploads: UploadStoreDep,
-    ingester: IngesterDep,
-    name: NameQuery = "dataset",
+    request: Request, ctx: UploadContextDep, name: NameQuery = "dataset"
 ) -> DatasetPublic:
+    owner, settings, storage = ctx.owner, ctx.settings, ctx.storage
+    datasets, uploads = ctx.datasets, ctx.uploads
     declared = _declared_length(request)
     if declared is not None and declared > settings.max_upload_bytes:
         raise HTTPException(
@@ -189,21 +202,11 @@ async def upload_dataset(
         raise HTTPException(
             status.HTTP_422_UNPROCESSABLE_CONTENT, "empty body: send the archive bytes"
         )
-    with ingester.slots.take() as got:
+    with ctx.ingester.slots.take() as got:
         if not got:
             archive.unlink(missing_ok=True)
             raise _busy(settings)
-        return await _ingest(
-            archive,
-            owner=owner,
-            name=name,
-            sha256=sha256,
-            size=size,
-            settings=settings,
-            storage=storage,
-            datasets=datasets,
-            ingester=ingester,
-        )
+        return await _ingest(ctx, archive, name=name, sha256=sha256, size=size)
 
 
 # --- resumable uploads: init, parts at an offset, commit ----------------------------------
@@ -232,14 +235,8 @@ def _offset(storage: Storage, upload_id: str) -> int:
     responses=_ERRORS,
     summary="Start a resumable upload",
 )
-def create_upload(
-    body: UploadCreate,
-    owner: CurrentOwner,
-    settings: SettingsDep,
-    storage: StorageDep,
-    datasets: DatasetStoreDep,
-    uploads: UploadStoreDep,
-) -> UploadPublic:
+def create_upload(body: UploadCreate, ctx: UploadContextDep) -> UploadPublic:
+    owner, settings, storage = ctx.owner, ctx.settings, ctx.storage
     if body.size > settings.max_upload_bytes:
         # A declared size, not a body: an invalid value (the schema states the maximum).
         raise HTTPException(
@@ -247,10 +244,10 @@ def create_upload(
             f"size: archive of {body.size} bytes exceeds the limit of "
             f"{settings.max_upload_bytes} bytes",
         )
-    quotas.check_new_upload(owner, body.size, settings, datasets, uploads)
+    quotas.check_new_upload(owner, body.size, settings, ctx.datasets, ctx.uploads)
     # Parts of uploads abandoned longer than their record lives are of no use to anyone.
     storage.sweep("uploads", max_age_s=settings.upload_ttl_s)
-    record = uploads.create(owner=owner, name=body.name, size=body.size, sha256=body.sha256)
+    record = ctx.uploads.create(owner=owner, name=body.name, size=body.size, sha256=body.sha256)
     path = storage.upload_path(record["id"])
     path.parent.mkdir(parents=True, exist_ok=True)
     path.touch()
@@ -263,15 +260,9 @@ def create_upload(
     responses=_ERRORS,
     summary="Where a resumable upload stands (its offset)",
 )
-def get_upload(
-    upload_id: UploadId,
-    owner: CurrentOwner,
-    settings: SettingsDep,
-    storage: StorageDep,
-    uploads: UploadStoreDep,
-) -> UploadPublic:
-    record = _owned_upload(uploads, upload_id, owner)
-    return _public_upload(record, _offset(storage, upload_id), settings)
+def get_upload(upload_id: UploadId, ctx: UploadContextDep) -> UploadPublic:
+    record = _owned_upload(ctx.uploads, upload_id, ctx.owner)
+    return _public_upload(record, _offset(ctx.storage, upload_id), ctx.settings)
 
 
 @router.put(
@@ -284,12 +275,10 @@ def get_upload(
 async def upload_part(
     upload_id: UploadId,
     request: Request,
-    owner: CurrentOwner,
-    settings: SettingsDep,
-    storage: StorageDep,
-    uploads: UploadStoreDep,
+    ctx: UploadContextDep,
     offset: Annotated[int, Query(ge=0, description="Must equal the bytes received so far.")],
 ) -> UploadPublic:
+    owner, settings, storage, uploads = ctx.owner, ctx.settings, ctx.storage, ctx.uploads
     record = _owned_upload(uploads, upload_id, owner)
     if record.get("dataset_id"):
         raise HTTPException(
@@ -335,15 +324,9 @@ async def upload_part(
     responses=_ERRORS,
     summary="Finish a resumable upload: check, unpack, validate and register the dataset",
 )
-async def commit_upload(
-    upload_id: UploadId,
-    owner: CurrentOwner,
-    settings: SettingsDep,
-    storage: StorageDep,
-    uploads: UploadStoreDep,
-    datasets: DatasetStoreDep,
-    ingester: IngesterDep,
-) -> DatasetPublic:
+async def commit_upload(upload_id: UploadId, ctx: UploadContextDep) -> DatasetPublic:
+    owner, settings, storage = ctx.owner, ctx.settings, ctx.storage
+    uploads, datasets = ctx.uploads, ctx.datasets
     record = _owned_upload(uploads, upload_id, owner)
     # Held through unpacking and validation, so a retried commit waits rather than racing.
     async with upload_lock(uploads, upload_id, settings.upload_lock_ttl_s):
@@ -358,7 +341,7 @@ async def commit_upload(
                 f"upload incomplete: {received} of {record['size']} bytes received",
             )
         quotas.check_new_dataset(owner, settings, datasets)
-        with ingester.slots.take() as got:
+        with ctx.ingester.slots.take() as got:
             if not got:
                 raise _busy(settings)  # the upload stays: commit again later
             sha256 = await run_in_threadpool(sha256_file, path)
@@ -374,15 +357,7 @@ async def commit_upload(
             path.rename(archive)
             try:
                 dataset = await _ingest(
-                    archive,
-                    owner=owner,
-                    name=record["name"],
-                    sha256=sha256,
-                    size=received,
-                    settings=settings,
-                    storage=storage,
-                    datasets=datasets,
-                    ingester=ingester,
+                    ctx, archive, name=record["name"], sha256=sha256, size=received
                 )
             except Exception:
                 uploads.delete(upload_id, owner)  # refused or failed: the bytes are gone

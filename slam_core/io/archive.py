@@ -189,6 +189,14 @@ class _Tree:
         self.kinds[pure] = kind
         return self.dest.joinpath(*pure.parts)
 
+    def file_target(self, name: str, *, is_dir: bool) -> Path | None:
+        """Where the file member ``name`` goes; None for a folder (made here) or the root."""
+        target = self.target(name, is_dir=is_dir)
+        if target is not None and is_dir:
+            target.mkdir(parents=True, exist_ok=True)
+            return None
+        return target
+
     def write(self, name: str, src: IO[bytes], target: Path) -> None:
         target.parent.mkdir(parents=True, exist_ok=True)
         with target.open("xb") as out, _guard(self.kind, name):
@@ -233,11 +241,8 @@ def _unpack_zip(archive: Path, tree: _Tree) -> None:
                     f"member {_shown(info.filename)} uses compression method "
                     f"{info.compress_type}; supported: {', '.join(_ZIP_METHODS.values())}"
                 )
-            target = tree.target(info.filename, is_dir=info.is_dir())
+            target = tree.file_target(info.filename, is_dir=info.is_dir())
             if target is None:
-                continue
-            if info.is_dir():
-                target.mkdir(parents=True, exist_ok=True)
                 continue
             with _guard(tree.kind, info.filename), zf.open(info) as src:
                 tree.write(info.filename, src, target)
@@ -281,11 +286,8 @@ def _unpack_tar(archive: Path, tree: _Tree, compressed: bool) -> None:
                 raise ArchiveError(f"member {_shown(member.name)} is a link")
             if not (member.isdir() or member.isfile()):
                 raise ArchiveError(f"member {_shown(member.name)} is not a regular file")
-            target = tree.target(member.name, is_dir=member.isdir())
+            target = tree.file_target(member.name, is_dir=member.isdir())
             if target is None:
-                continue
-            if member.isdir():
-                target.mkdir(parents=True, exist_ok=True)
                 continue
             with _guard(tree.kind, member.name):
                 src = tf.extractfile(member)
