@@ -162,6 +162,23 @@ def _is_float(text: str) -> bool:
     return True
 
 
+def _odom_line(cur: _Line, odom_t: list[int], odom_poses: list[np.ndarray]) -> bool:
+    """Add an ODOM line's pose to ``odom_t`` / ``odom_poses``; False if it was dropped."""
+    pose = cur.floats(3, "x y theta")
+    cur.floats(3, "tv rv accel")
+    t_ns = _seconds_to_ns(cur.floats(1, "timestamp")[0])
+    # Loggers repeat stamps (keep the newest pose) and some write 0 or a stamp from
+    # the past (intel-corrected: 841 lines stamped 0): those cannot be placed.
+    if odom_t and t_ns == odom_t[-1]:
+        odom_poses[-1] = pose
+    elif odom_t and t_ns < odom_t[-1]:
+        return False
+    else:
+        odom_t.append(t_ns)
+        odom_poses.append(pose)
+    return True
+
+
 def _laser_fields(
     cur: _Line, kind: str
 ) -> tuple[float, float, float, np.ndarray, np.ndarray, np.ndarray]:
@@ -208,18 +225,7 @@ def read_carmen(path: str | Path, max_range: float | None = None) -> CarmenLog:
         if kind == "PARAM" and len(fields) >= 3 and fields[1] == "robot_frontlaser_offset":
             laser_offset = float(fields[2]) if _is_float(fields[2]) else 0.0
         elif kind == "ODOM":
-            pose = cur.floats(3, "x y theta")
-            cur.floats(3, "tv rv accel")
-            t_ns = _seconds_to_ns(cur.floats(1, "timestamp")[0])
-            # Loggers repeat stamps (keep the newest pose) and some write 0 or a stamp from
-            # the past (intel-corrected: 841 lines stamped 0): those cannot be placed.
-            if odom_t and t_ns == odom_t[-1]:
-                odom_poses[-1] = pose
-            elif odom_t and t_ns < odom_t[-1]:
-                dropped_odom += 1
-            else:
-                odom_t.append(t_ns)
-                odom_poses.append(pose)
+            dropped_odom += 0 if _odom_line(cur, odom_t, odom_poses) else 1
         elif kind in ("FLASER", "ROBOTLASER1"):
             start, step, limit, ranges, pose, odo = _laser_fields(cur, kind)
             n = ranges.shape[0]
