@@ -26,6 +26,11 @@ class Message(BaseModel):
     errors: list[FieldError] | None = None
 
 
+def error_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """The OpenAPI ``responses`` of these error statuses, each answered with a ``Message``."""
+    return {code: {"model": Message} for code in codes}
+
+
 def _strict_params(value: Any, handler: ValidatorFunctionWrapHandler) -> Any:
     # The API takes no "30" for an int and no true for a number (the CLI may stay lax):
     # strictness has to be asked for at validation time to reach nested models.

@@ -33,6 +33,7 @@ from service.models import (
     Message,
     UploadCreate,
     UploadPublic,
+    error_responses,
 )
 from service.settings import Settings
 from service.storage import Storage, sha256_file
@@ -52,12 +53,7 @@ _ARCHIVE_BODY: dict[str, Any] = {
     }
 }
 _ERRORS: dict[int | str, dict[str, Any]] = {
-    400: {"model": Message},
-    401: {"model": Message},
-    404: {"model": Message},
-    409: {"model": Message},
-    413: {"model": Message},
-    422: {"model": Message},
+    **error_responses(400, 401, 404, 409, 413, 422),
     429: {"model": Message, "description": "Quota or ingest capacity reached"},
 }
 

@@ -29,6 +29,7 @@ from service.models import (
     JobLogEntry,
     JobPublic,
     Message,
+    error_responses,
 )
 from service.params import effective_params, stage_weights
 from service.storage import is_safe_name
@@ -38,12 +39,7 @@ from slam_core.config import RunParams
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
 JobId = Annotated[str, PathParam(pattern=ID_PATTERN, description="A job id.")]
-_ERRORS: dict[int | str, dict[str, Any]] = {
-    400: {"model": Message},
-    401: {"model": Message},
-    404: {"model": Message},
-    409: {"model": Message},
-}
+_ERRORS = error_responses(400, 401, 404, 409)
 
 
 def _public(job: dict[str, Any]) -> JobPublic:
