@@ -28,7 +28,7 @@ from slam_core.posegraph_loops import (
     optimise_keyframes,
     thinned_keyframes,
 )
-from slam_core.posegraph_match import MapModel, build_grid, scan_points
+from slam_core.posegraph_match import KeyframeScans, MapModel, build_grid, scan_points
 from slam_core.trajectory import Trajectory
 
 
@@ -68,15 +68,15 @@ def final_result(
         )
 
     odometry = engine.odometry_at_scans().poses[key]
-    result = optimise_keyframes(poses[key], points_of(key), translation[:2], bp, odometry)
+    result = optimise_keyframes(
+        KeyframeScans(poses[key], points_of(key), translation[:2]), bp, odometry
+    )
     solved = time.perf_counter()
     corrected = carry(poses, key, result.poses)
     # the map at the engine's update spacing, along the corrected path
     mapped = keyframes(corrected, params.update_distance, params.update_yaw or np.inf)
     grid = build_grid(
-        corrected[mapped],
-        points_of(mapped),
-        translation[:2],
+        KeyframeScans(corrected[mapped], points_of(mapped), translation[:2]),
         params.resolution,
         None,
         bp.map_model,

@@ -52,6 +52,7 @@ from slam_core import posegraph as pg
 from slam_core import se2
 from slam_core.likelihood import FieldWindow
 from slam_core.posegraph_match import (
+    KeyframeScans,
     MapModel,
     Match,
     Search,
@@ -276,24 +277,21 @@ def effective_travel(dist: np.ndarray, anchors: np.ndarray) -> np.ndarray:
 
 # --- graph ------------------------------------------------------------------------------
 def sequential_edges(
-    poses: np.ndarray,
-    points: Sequence[np.ndarray],
-    sensor_xy: np.ndarray,
-    params: BackendParams,
-    odometry: np.ndarray | None = None,
+    scans: KeyframeScans, params: BackendParams, odometry: np.ndarray | None = None
 ) -> pg.Edges:
     """Edges ``k -> k + 1`` between keyframes: the filter's step (std floor ``seq_sigma_*``
     plus ``seq_q_*`` per metre), refined by scan matching with ``seq_refine`` (scan ``k + 1``
     on the field of scan ``k``, from the odometry's step; information from the score
     volume); with ``odometry`` (K, 3) also the odometry's step."""
     p = params
+    poses = scans.poses
     n = poses.shape[0]
     z = se2.between(poses[:-1], poses[1:])
     length = np.hypot(z[:, 0], z[:, 1])
     var_yaw = math.radians(p.seq_sigma_yaw_deg) ** 2 + p.seq_q_yaw * length
     info = pg.informations(p.seq_sigma_xy**2 + p.seq_q_xy * length, var_yaw)
     if p.seq_refine:
-        _refine_steps(poses, points, sensor_xy, p, odometry, z, info)
+        _refine_steps(scans, p, odometry, z, info)
     edges = pg.Edges()
     edges.extend(np.arange(n - 1), np.arange(1, n), z, info, pg.SEQUENTIAL)
     if odometry is not None:
@@ -306,15 +304,14 @@ def sequential_edges(
 
 
 def _refine_steps(
-    poses: np.ndarray,
-    points: Sequence[np.ndarray],
-    sensor_xy: np.ndarray,
+    scans: KeyframeScans,
     p: BackendParams,
     odometry: np.ndarray | None,
     z: np.ndarray,
     info: np.ndarray,
 ) -> None:
     """Replace the steps ``z`` (K-1, 3) and their ``info`` in place by scan matches."""
+    poses, points = scans.poses, scans.points
     search = Search(
         p.fine_resolution, p.fine_sigma, p.seq_search, p.seq_search_yaw_deg, p.seq_yaw_step_deg
     )
@@ -328,7 +325,7 @@ def _refine_steps(
             if odometry is None
             else se2.compose(poses[k], se2.between(*odometry[k : k + 2]))
         )
-        grid = build_grid(poses, points, sensor_xy, p.fine_resolution, [k], p.map_model)
+        grid = build_grid(scans, p.fine_resolution, [k], p.map_model)
         pose, score, vol, yaw = correlate(
             field_of(grid, p.fine_sigma, pad), search, guess, points[k + 1]
         )
@@ -386,22 +383,9 @@ class Submaps:
     kept for the few most recent (queries along a revisit hit the same ones)."""
 
     def __init__(
-        self,
-        poses: np.ndarray,
-        points: Sequence[np.ndarray],
-        sensor_xy: np.ndarray,
-        dist: np.ndarray,
-        params: BackendParams,
-        keep: int = 12,
+        self, scans: KeyframeScans, dist: np.ndarray, params: BackendParams, keep: int = 12
     ) -> None:
-        self.poses, self.points, self.sensor_xy, self.dist, self.p = (
-            poses,
-            points,
-            sensor_xy,
-            dist,
-            params,
-        )
-        self.keep = keep
+        self.scans, self.dist, self.p, self.keep = scans, dist, params, keep
         self._cache: OrderedDict[int, tuple[FieldWindow, FieldWindow] | None] = OrderedDict()
 
     def centre(self, j: int) -> int:
@@ -420,17 +404,13 @@ class Submaps:
         # is in the submap too and shows as a second peak
         reach = p.submap_half + p.query_spacing
         near = np.nonzero(np.abs(self.dist - self.dist[c]) <= reach)[0]
-        nodes = [q for q in near.tolist() if self.points[q].shape[0] >= p.min_points]
+        nodes = [q for q in near.tolist() if self.scans.points[q].shape[0] >= p.min_points]
         out = None
         if nodes:
             pad_c = int(math.ceil(p.search_xy / p.coarse_resolution)) + 3
             pad_f = int(math.ceil(p.fine_search / p.fine_resolution)) + 3
-            coarse = build_grid(
-                self.poses, self.points, self.sensor_xy, p.coarse_resolution, nodes, p.map_model
-            )
-            fine = build_grid(
-                self.poses, self.points, self.sensor_xy, p.fine_resolution, nodes, p.map_model
-            )
+            coarse = build_grid(self.scans, p.coarse_resolution, nodes, p.map_model)
+            fine = build_grid(self.scans, p.fine_resolution, nodes, p.map_model)
             out = (field_of(coarse, p.coarse_sigma, pad_c), field_of(fine, p.fine_sigma, pad_f))
         self._cache[c] = out
         if len(self._cache) > self.keep:
@@ -572,20 +552,15 @@ class BackendResult:
 
 
 def optimise_keyframes(
-    poses: np.ndarray,
-    points: Sequence[np.ndarray],
-    sensor_xy: np.ndarray,
-    params: BackendParams,
-    odometry: np.ndarray | None = None,
+    scans: KeyframeScans, params: BackendParams, odometry: np.ndarray | None = None
 ) -> BackendResult:
-    """Correct keyframe ``poses`` (K, 3) by loop closure (see the module docstring);
-    ``points[k]`` the (P, 2) vehicle-frame points of keyframe ``k``, ``sensor_xy`` (2,)
-    the lidar origin in the vehicle frame, ``odometry`` (K, 3) dead reckoning at the
-    keyframes (adds odometry edges)."""
+    """Correct the keyframes' poses (K, 3) by loop closure (see the module docstring);
+    ``odometry`` (K, 3): dead reckoning at the keyframes (adds odometry edges)."""
     p = params
+    poses, points = scans.poses, scans.points
     x = np.asarray(poses, dtype=np.float64).copy()
     dist = travelled(x)  # path is measured on the filter's poses, fixed over rounds
-    base = sequential_edges(x, points, sensor_xy, p, odometry)
+    base = sequential_edges(scans.at(x), p, odometry)
     stats = LoopStats()
     loops: list[Loop] = []
     tested: set[tuple[int, int]] = set()
@@ -593,7 +568,7 @@ def optimise_keyframes(
     queries = queries[queries < x.shape[0]]
     edges = base
     for _ in range(p.rounds):
-        submaps = Submaps(x, points, sensor_xy, dist, p)
+        submaps = Submaps(scans.at(x), dist, p)
         anchors = np.array([q for lp in loops for q in (lp.i, lp.j)], dtype=np.int64)
         to_anchor = effective_travel(dist, anchors)
         new = _detect(x, points, dist, to_anchor, queries, submaps, tested, stats, p)

@@ -77,26 +77,38 @@ def scan_points(
     return out
 
 
+@dataclass(frozen=True)
+class KeyframeScans:
+    """Keyframes with their scans: ``poses`` (K, 3) world poses [x, y, yaw] (m, rad),
+    ``points[k]`` the (P_k, 2) vehicle-frame points of keyframe ``k`` (m), ``sensor_xy``
+    (2,) the lidar origin in the vehicle frame (m)."""
+
+    poses: np.ndarray
+    points: Sequence[np.ndarray]
+    sensor_xy: np.ndarray
+
+    def at(self, poses: np.ndarray) -> KeyframeScans:
+        """The same scans at other (K, 3) poses (a corrected trajectory)."""
+        return KeyframeScans(poses, self.points, self.sensor_xy)
+
+
 def build_grid(
-    poses: np.ndarray,
-    points: Sequence[np.ndarray],
-    sensor_xy: np.ndarray,
+    scans: KeyframeScans,
     resolution: float,
     nodes: Sequence[int] | np.ndarray | None = None,
     model: MapModel | None = None,
     tile_size: int = 64,
 ) -> TiledGrid:
-    """A fresh occupancy grid with the scans ``points[k]`` of ``nodes`` (default all) ray
-    traced from ``poses[k]`` (N, 3); ``sensor_xy`` (2,) the lidar origin in the vehicle
-    frame. Also the final map of a corrected trajectory."""
+    """A fresh occupancy grid with the scans of ``nodes`` (default all) ray traced from
+    their poses. Also the final map of a corrected trajectory."""
     m = model or MapModel()
     grid = TiledGrid(resolution, tile_size)
-    sxy = np.ascontiguousarray(np.asarray(sensor_xy, dtype=np.float64)[:2])
-    for k in range(len(points)) if nodes is None else nodes:
-        pts = points[k]
+    sxy = np.ascontiguousarray(np.asarray(scans.sensor_xy, dtype=np.float64)[:2])
+    for k in range(len(scans.points)) if nodes is None else nodes:
+        pts = scans.points[k]
         if pts.shape[0] == 0:
             continue
-        pose = np.ascontiguousarray(poses[k], dtype=np.float64)
+        pose = np.ascontiguousarray(scans.poses[k], dtype=np.float64)
         reach = float(np.sqrt((pts**2).sum(axis=1).max())) + 1.0
         grid.reserve(pose[0] - reach, pose[1] - reach, pose[0] + reach, pose[1] + reach)
         kernels.update_map(

@@ -144,8 +144,12 @@ def test_match_recovers_an_offset_on_the_lattice() -> None:
     p = pl.BackendParams()
     map_poses = _route([(25.0, 25.0), (45.0, 25.0)])
     points = [_scan(q, walls) for q in map_poses]
-    coarse = pm.field_of(pm.build_grid(map_poses, points, np.zeros(2), 0.4), 0.6, 30)
-    fine = pm.field_of(pm.build_grid(map_poses, points, np.zeros(2), 0.2), 0.4, 10)
+    coarse = pm.field_of(
+        pm.build_grid(pm.KeyframeScans(map_poses, points, np.zeros(2)), 0.4), 0.6, 30
+    )
+    fine = pm.field_of(
+        pm.build_grid(pm.KeyframeScans(map_poses, points, np.zeros(2)), 0.2), 0.4, 10
+    )
     truth = np.array([30.0, 26.0, 0.3])
     guess = truth + np.array([1.5, -1.0, np.deg2rad(3.0)])
     m = pm.match(
@@ -193,7 +197,7 @@ def _lattice_drive() -> tuple[np.ndarray, np.ndarray, list[np.ndarray]]:
 def test_revisit_drive_is_corrected_and_no_false_loop_is_kept() -> None:
     truth, drifted, points = _lattice_drive()
     p = pl.BackendParams()
-    result = pl.optimise_keyframes(drifted, points, np.zeros(2), p)
+    result = pl.optimise_keyframes(pm.KeyframeScans(drifted, points, np.zeros(2)), p)
     # every kept loop is the true relative pose, none one block off
     assert result.stats.accepted >= 5
     for lp in result.loops:
@@ -214,7 +218,7 @@ def test_uncertainty_spanning_two_look_alike_intersections_closes_no_loop() -> N
         search_xy=36.0,
         submap_half=40.0,  # the scans reach 30 m: a submap over the whole window
     )
-    result = pl.optimise_keyframes(drifted, points, np.zeros(2), wide)
+    result = pl.optimise_keyframes(pm.KeyframeScans(drifted, points, np.zeros(2)), wide)
     assert result.stats.matched > 0
     assert result.stats.accepted == 0
     assert result.stats.ambiguous == result.stats.matched
@@ -238,6 +242,6 @@ def test_aces_backend_improves_a_drifted_trajectory() -> None:
     points = pm.scan_points(log.ranges[:n], dirs, tr, 0.1, 40.0)
     drifted = _drifted(ref, np.deg2rad(0.05))
     p = pl.BackendParams.for_resolution(0.05, rounds=2)
-    result = pl.optimise_keyframes(drifted, points, tr[:2], p, odometry=drifted)
+    result = pl.optimise_keyframes(pm.KeyframeScans(drifted, points, tr[:2]), p, odometry=drifted)
     assert result.stats.accepted > 0
     assert _rmse(result.poses, ref) < 0.5 * _rmse(drifted, ref)
