@@ -6,43 +6,18 @@ randomness comes from the ``np.random.Generator`` passed in.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Literal
 
 import numpy as np
 
 from slam_core.errors import GeometryError, ParameterError
+from slam_core.se2 import compose
 
 
 def _check_particles(particles: np.ndarray) -> None:
     if particles.ndim != 2 or particles.shape[1] != 3:
         raise GeometryError(f"particles must be (N, 3) [x, y, yaw], got {particles.shape}")
-
-
-def relative_motion(prev: np.ndarray, curr: np.ndarray) -> np.ndarray:
-    """Increment from pose ``prev`` to ``curr`` expressed in ``prev``'s frame.
-
-    prev, curr: (..., 3) [x, y, yaw] world poses (m, rad). Returns (..., 3)
-    [dx_forward, dy_left, dyaw] (m, m, rad), the yaw difference not wrapped (odometry yaw
-    is continuous).
-    """
-    d = np.asarray(curr, dtype=np.float64) - np.asarray(prev, dtype=np.float64)
-    c, s = np.cos(prev[..., 2]), np.sin(prev[..., 2])
-    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1], d[..., 2]], -1)
-
-
-def compose(poses: np.ndarray, increments: np.ndarray) -> np.ndarray:
-    """Apply body-frame increments to poses.
-
-    poses: (N, 3) world poses [x, y, yaw] (m, rad); increments: (N, 3) or (3,)
-    [dx_forward, dy_left, dyaw] in each pose's own frame. Returns (N, 3) world poses.
-    """
-    inc = np.broadcast_to(increments, poses.shape)
-    c, s = np.cos(poses[:, 2]), np.sin(poses[:, 2])
-    out = np.empty_like(poses)
-    out[:, 0] = poses[:, 0] + c * inc[:, 0] - s * inc[:, 1]
-    out[:, 1] = poses[:, 1] + s * inc[:, 0] + c * inc[:, 1]
-    out[:, 2] = poses[:, 2] + inc[:, 2]
-    return out
 
 
 def motion_noise_sigma(
@@ -104,9 +79,32 @@ def effective_sample_size(weights: np.ndarray) -> float:
     return float(1.0 / np.sum(np.square(weights)))
 
 
+# The resampling methods, by name: each gives the (N,) increasing draws in [0, 1) that pick
+# the particles from the weights' cumulative sum. ``RunParams.resampling`` offers exactly
+# these (``ResamplingMethod``; tests/test_filter.py keeps the two in step): a new method is
+# a function and its two entries here.
+ResamplingMethod = Literal["stratified", "systematic"]
+
+
+def _stratified_draws(n: int, rng: np.random.Generator) -> np.ndarray:
+    """One uniform draw in each of the N strata [i/N, (i+1)/N)."""
+    return (np.arange(n) + rng.random(n)) / n
+
+
+def _systematic_draws(n: int, rng: np.random.Generator) -> np.ndarray:
+    """One uniform draw shared by all N strata."""
+    return (np.arange(n) + rng.random()) / n
+
+
+RESAMPLING: dict[str, Callable[[int, np.random.Generator], np.ndarray]] = {
+    "stratified": _stratified_draws,
+    "systematic": _systematic_draws,
+}
+
+
 def resample_indices(
     weights: np.ndarray,
-    method: Literal["stratified", "systematic"],
+    method: ResamplingMethod,
     rng: np.random.Generator,
 ) -> np.ndarray:
     """(N,) int64 indices of the particles drawn in proportion to (N,) normalised weights.
@@ -117,12 +115,10 @@ def resample_indices(
     (systematic: exactly one of the two).
     """
     n = weights.shape[0]
-    if method == "stratified":
-        u = (np.arange(n) + rng.random(n)) / n
-    elif method == "systematic":
-        u = (np.arange(n) + rng.random()) / n
-    else:
+    draws = RESAMPLING.get(method)
+    if draws is None:
         raise ParameterError(f"unknown resampling method {method!r}")
+    u = draws(n, rng)
     cdf = np.cumsum(weights)
     cdf[-1] = 1.0  # guard the last stratum against rounding
     return np.searchsorted(cdf, u, side="right").astype(np.int64)

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from slam_core.calibration import Calibration, EncoderParams, Extrinsic, LidarParams
 from slam_core.errors import DatasetError
 from slam_core.trajectory import Trajectory
 
@@ -161,6 +162,47 @@ def _is_float(text: str) -> bool:
     return True
 
 
+def _odom_line(cur: _Line, odom_t: list[int], odom_poses: list[np.ndarray]) -> bool:
+    """Add an ODOM line's pose to ``odom_t`` / ``odom_poses``; False if it was dropped."""
+    pose = cur.floats(3, "x y theta")
+    cur.floats(3, "tv rv accel")
+    t_ns = _seconds_to_ns(cur.floats(1, "timestamp")[0])
+    # Loggers repeat stamps (keep the newest pose) and some write 0 or a stamp from
+    # the past (intel-corrected: 841 lines stamped 0): those cannot be placed.
+    if odom_t and t_ns == odom_t[-1]:
+        odom_poses[-1] = pose
+    elif odom_t and t_ns < odom_t[-1]:
+        return False
+    else:
+        odom_t.append(t_ns)
+        odom_poses.append(pose)
+    return True
+
+
+def _laser_fields(
+    cur: _Line, kind: str
+) -> tuple[float, float, float, np.ndarray, np.ndarray, np.ndarray]:
+    """The fields of a FLASER or ROBOTLASER1 line up to its timestamp: first beam angle,
+    beam step (rad), range limit (m), the ranges, the laser pose and the odometry pose."""
+    if kind == "FLASER":
+        n = cur.count("num_readings")
+        ranges = cur.floats(n, "range readings")
+        start, step, limit = -np.pi / 2, np.pi / n, FLASER_DEFAULT_MAX_RANGE
+        pose = cur.floats(3, "x y theta")
+        odo = cur.floats(3, "odom_x odom_y odom_theta")
+        return start, step, limit, ranges, pose, odo
+    cur.floats(1, "laser_type")
+    start, _fov, step, limit = cur.floats(4, "start_angle fov resolution max_range")
+    cur.floats(2, "accuracy remission_mode")
+    n = cur.count("num_readings")
+    ranges = cur.floats(n, "range readings")
+    cur.floats(cur.count("num_remissions"), "remission values")
+    pose = cur.floats(3, "laser_pose x y theta")
+    odo = cur.floats(3, "robot_pose x y theta")
+    cur.floats(5, "tv rv forward_safety side_safety turn_axis")
+    return float(start), float(step), float(limit), ranges, pose, odo
+
+
 def read_carmen(path: str | Path, max_range: float | None = None) -> CarmenLog:
     """Read a CARMEN log. ``max_range`` overrides the message's (or FLASER's default) limit."""
     path = Path(path)
@@ -183,35 +225,10 @@ def read_carmen(path: str | Path, max_range: float | None = None) -> CarmenLog:
         if kind == "PARAM" and len(fields) >= 3 and fields[1] == "robot_frontlaser_offset":
             laser_offset = float(fields[2]) if _is_float(fields[2]) else 0.0
         elif kind == "ODOM":
-            pose = cur.floats(3, "x y theta")
-            cur.floats(3, "tv rv accel")
-            t_ns = _seconds_to_ns(cur.floats(1, "timestamp")[0])
-            # Loggers repeat stamps (keep the newest pose) and some write 0 or a stamp from
-            # the past (intel-corrected: 841 lines stamped 0): those cannot be placed.
-            if odom_t and t_ns == odom_t[-1]:
-                odom_poses[-1] = pose
-            elif odom_t and t_ns < odom_t[-1]:
-                dropped_odom += 1
-            else:
-                odom_t.append(t_ns)
-                odom_poses.append(pose)
+            dropped_odom += 0 if _odom_line(cur, odom_t, odom_poses) else 1
         elif kind in ("FLASER", "ROBOTLASER1"):
-            if kind == "FLASER":
-                n = cur.count("num_readings")
-                ranges = cur.floats(n, "range readings")
-                start, step, limit = -np.pi / 2, np.pi / n, FLASER_DEFAULT_MAX_RANGE
-                pose = cur.floats(3, "x y theta")
-                odo = cur.floats(3, "odom_x odom_y odom_theta")
-            else:
-                cur.floats(1, "laser_type")
-                start, _fov, step, limit = cur.floats(4, "start_angle fov resolution max_range")
-                cur.floats(2, "accuracy remission_mode")
-                n = cur.count("num_readings")
-                ranges = cur.floats(n, "range readings")
-                cur.floats(cur.count("num_remissions"), "remission values")
-                pose = cur.floats(3, "laser_pose x y theta")
-                odo = cur.floats(3, "robot_pose x y theta")
-                cur.floats(5, "tv rv forward_safety side_safety turn_axis")
+            start, step, limit, ranges, pose, odo = _laser_fields(cur, kind)
+            n = ranges.shape[0]
             t = cur.floats(1, "timestamp")[0]
             if n < 2:
                 raise cur.error(f"a scan needs at least 2 readings, found {n}", "num_readings")
@@ -257,4 +274,32 @@ def read_carmen(path: str | Path, max_range: float | None = None) -> CarmenLog:
         odometry=Trajectory(o_t, _unwrap(o_p)),
         laser_offset_x=laser_offset,
         warnings=tuple(warnings),
+    )
+
+
+# A Pioneer-class indoor robot: the logs carry no wheel data, so any consistent choice works.
+DEFAULT_ROBOT = EncoderParams(
+    resolution=2048, left_diameter=0.195, right_diameter=0.195, wheel_base=0.33
+)
+LIDAR_HEIGHT_M = 0.3
+
+
+def carmen_calibration(log: CarmenLog, encoder: EncoderParams = DEFAULT_ROBOT) -> Calibration:
+    """Parameter files for a converted log: level lidar at the laser offset, no cameras."""
+    # Rounded so the text files say "1", not "1.0000000000000013".
+    step = round(float(np.rad2deg(log.beam_angles[1] - log.beam_angles[0])), 9)
+    start = round(float(np.rad2deg(log.beam_angles[0])), 9)
+    end = round(float(np.rad2deg(log.beam_angles[-1])), 9)
+    lidar = LidarParams(
+        fov_deg=round(step * log.beam_angles.shape[0], 6),
+        start_angle_deg=start,
+        end_angle_deg=end,
+        angular_resolution_deg=step,
+        max_range=log.max_range,
+    )
+    return Calibration(
+        encoder=encoder,
+        lidar=lidar,
+        vehicle_to_lidar=Extrinsic(np.eye(3), np.array([log.laser_offset_x, 0.0, LIDAR_HEIGHT_M])),
+        vehicle_to_fog=Extrinsic.identity(),
     )

@@ -20,19 +20,16 @@ from typing import Any
 
 import cv2
 import numpy as np
+from tqdm import tqdm
 
 from slam_core.calibration import Calibration
 from slam_core.errors import ParameterError
+from slam_core.io.csvwrite import write_csv_rows
 from slam_core.io.paramwrite import write_param_dir
+from slam_core.io.truth_texture import TRUTH_ROAD_MASK, TRUTH_TEXTURE, TRUTH_TEXTURE_META
 from slam_core.io.tum import write_tum
 from slam_core.synth.config import SynthConfig
-from slam_core.synth.csvwrite import write_csv_rows
-from slam_core.synth.groundtex import (
-    TRUTH_ROAD_MASK,
-    TRUTH_TEXTURE,
-    TRUTH_TEXTURE_META,
-    truth_texture,
-)
+from slam_core.synth.groundtex import truth_texture
 from slam_core.synth.raycast import BoxGrid, beam_directions, build_grid, cast_scans
 from slam_core.synth.route import Drive, plan_drive
 from slam_core.synth.sensors import (
@@ -142,6 +139,8 @@ def _draw_truth(rng: np.random.Generator, config: SynthConfig) -> TrueSensorPara
     )
 
 
+# Over 80 lines: the generator's stages in their order, each a few calls, timed and
+# recorded in synth.json; it is a tool above the core (byte-for-byte output is tested).
 def generate_drive(
     out: Path,
     duration_s: float,
@@ -407,6 +406,4 @@ def _maybe_tqdm(
 ) -> Any:
     if not progress:
         return items
-    from tqdm import tqdm
-
     return tqdm(items, desc=desc, unit=unit)
