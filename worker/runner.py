@@ -228,18 +228,12 @@ def _add_timings(job: dict[str, Any], extra: dict[str, float]) -> dict[str, floa
     return timings
 
 
-def _advance_locked(
-    ctx: WorkerContext,
-    job_id: str,
-    step: int,
-    token: str,
-    heartbeat: Heartbeat,
-    expected_stage: str | None,
-) -> tuple[str, list[tuple[str, int]]]:
-    jobs, storage = ctx.jobs, ctx.storage
-    job = jobs.get(job_id)
+def _triage(ctx: WorkerContext, job_id: str, step: int) -> tuple[str, Any]:
+    """What a chained step finds before it runs: ("run", the record) when it is due now,
+    else the outcome and the successors to send."""
+    job = ctx.jobs.get(job_id)
     if job is None:
-        storage.remove(storage.job_dir(job_id))  # deleted while queued
+        ctx.storage.remove(ctx.storage.job_dir(job_id))  # deleted while queued
         return "deleted", []
     if JobState(job["state"]) in TERMINAL_STATES:
         return "finished", []
@@ -254,7 +248,22 @@ def _advance_locked(
     if job["cancel_requested"]:
         _cancel(ctx, job)
         return "canceled", []
+    return "run", job
 
+
+def _advance_locked(
+    ctx: WorkerContext,
+    job_id: str,
+    step: int,
+    token: str,
+    heartbeat: Heartbeat,
+    expected_stage: str | None,
+) -> tuple[str, list[tuple[str, int]]]:
+    jobs, storage = ctx.jobs, ctx.storage
+    verdict, found = _triage(ctx, job_id, step)
+    if verdict != "run":
+        return verdict, found
+    job: dict[str, Any] = found
     stages: list[str] = job["stages"]
     stage: str = job["stage"] or stages[0]
     if expected_stage is not None and stage != expected_stage:
@@ -270,35 +279,15 @@ def _advance_locked(
     if ran is None:
         return "failed", []
     result, parts = ran
-    next_stage = _next_stage(stages, stage) if result.stage_done else stage
     elapsed = time.perf_counter() - t0
     if not heartbeat.ok or not jobs.holds_lock(job_id, token):
         raise LockLost(job_id)
-
-    fields = dict(result.fields)
-    compute_s = float(job["compute_s"]) + elapsed
-    fields.update(steps_done=step + 1, compute_s=compute_s)
-    fields["timings_s"] = _add_timings(job, result.timings)
-    fields.update(
-        stage_accounts(job, stage, elapsed, 1.0 if result.stage_done else result.stage_fraction)
-    )
-    scans = int(fields.get("scans_done", job["scans_done"]) or 0) - int(job["scans_done"] or 0)
-    record_step(jobs.r, stage, elapsed, scans)
-    if result.stage_done:
-        fields.update(stage_step0=step + 1, parts_total=parts, parts_done=0)
-        if parts:
-            jobs.clear_parts(job_id)  # a planner rerun after a kill starts from none done
-            fields["fan_out_at"] = time.time()
-            # what the fanned-out stage had spent before (the parts' wall time adds to it)
-            fields["fan_out_base_s"] = float(
-                fields["stage_seconds"].get(_next_stage(stages, stage), 0.0)
-            )
+    fields = _step_fields(ctx, job, step, stage, result, parts, elapsed)
+    next_stage = fields["stage"]
     if next_stage == "":
+        del fields["stage"]
         fields.update(
-            state=JobState.succeeded.value,
-            progress=100.0,
-            eta_s=0.0,
-            finished_at=now_iso(),
+            state=JobState.succeeded.value, progress=100.0, eta_s=0.0, finished_at=now_iso()
         )
         jobs.update(job_id, **fields)
         storage.remove_checkpoints(job_id)
@@ -306,7 +295,6 @@ def _advance_locked(
         return "succeeded", []
 
     fraction = 0.0 if next_stage != stage else result.stage_fraction
-    fields["stage"] = next_stage
     fields["progress"] = overall_progress(stages, next_stage, fraction)
     fields["eta_s"] = eta_all_stages({**job, **fields})
     jobs.update(job_id, **fields)
@@ -320,6 +308,38 @@ def _advance_locked(
         _cancel(ctx, latest)
         return "canceled", []
     return "advanced", _successors(ctx, latest)[0]
+
+
+def _step_fields(
+    ctx: WorkerContext,
+    job: dict[str, Any],
+    step: int,
+    stage: str,
+    result: StepResult,
+    parts: int,
+    elapsed: float,
+) -> dict[str, Any]:
+    """The record's fields after chained step ``step`` of ``stage`` ran (``stage`` is the
+    one the job goes on with, "" when it has ended)."""
+    stages: list[str] = job["stages"]
+    fields = dict(result.fields)
+    fields.update(steps_done=step + 1, compute_s=float(job["compute_s"]) + elapsed)
+    fields["timings_s"] = _add_timings(job, result.timings)
+    fields.update(
+        stage_accounts(job, stage, elapsed, 1.0 if result.stage_done else result.stage_fraction)
+    )
+    scans = int(fields.get("scans_done", job["scans_done"]) or 0) - int(job["scans_done"] or 0)
+    record_step(ctx.jobs.r, stage, elapsed, scans)
+    next_stage = _next_stage(stages, stage) if result.stage_done else stage
+    if result.stage_done:
+        fields.update(stage_step0=step + 1, parts_total=parts, parts_done=0)
+        if parts:
+            ctx.jobs.clear_parts(job["id"])  # a planner rerun after a kill starts from none
+            fields["fan_out_at"] = time.time()
+            # what the fanned-out stage had spent before (the parts' wall time adds to it)
+            fields["fan_out_base_s"] = float(fields["stage_seconds"].get(next_stage, 0.0))
+    fields["stage"] = next_stage
+    return fields
 
 
 def _next_stage(stages: list[str], stage: str) -> str:
