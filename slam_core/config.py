@@ -90,6 +90,16 @@ class RunParams(BaseModel):
     field_sigma: float = Field(
         0.3, gt=0.0, le=10.0, description="Width (m) of the likelihood field ('field')."
     )
+    search: Literal["multires", "exhaustive"] = Field(
+        "multires",
+        description=(
+            "How the count models ('occupied', 'known') find each particle's best offset: "
+            "'multires' skips offsets whose bound (a 3 x 3 max-dilated map and the prior) "
+            "cannot beat the best so far, the same answer bit for bit with a fraction of "
+            "the lookups (slam_core.search); 'exhaustive' counts every offset "
+            "(slam_core.kernels.correlate). 'field' always scores every offset."
+        ),
+    )
     offset_sigma: float | None = Field(
         0.05,
         gt=0.0,

@@ -47,7 +47,7 @@ from typing import Any
 
 import numpy as np
 
-from slam_core import kernels, likelihood
+from slam_core import kernels, likelihood, search
 from slam_core.calibration import Extrinsic
 from slam_core.config import RunParams
 from slam_core.errors import GeometryError, ParameterError, SlamError
@@ -330,7 +330,8 @@ class SlamEngine:
             if p.move_to_best:
                 self.particles += self._refined
         else:
-            kernels.correlate(
+            match = search.correlate if p.search == "multires" else kernels.correlate
+            match(
                 self.particles,
                 points,
                 self._yaw_offsets,
