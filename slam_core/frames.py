@@ -1,7 +1,7 @@
 """Frames of a run (map, path, particles, optionally texture) and the video made from them.
 
 Frames are rendered straight from the grid's tiles at a coarser cell size (each tile
-shrunk by a max/min block reduction that keeps walls visible), so a frame costs in
+shrunk by a compiled max/min block reduction that keeps walls visible), so a frame costs in
 proportion to the tiles seen, never a dense copy of the whole map at full resolution.
 The video is H.264 in an MP4 (yuv420p, +faststart, so browsers play it while it loads),
 encoded by the ffmpeg that the imageio-ffmpeg wheel ships; the preview is an animated WebP.
@@ -15,6 +15,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from numba import njit
 
 from slam_core.errors import SlamError
 from slam_core.grid import TiledGrid
@@ -35,17 +36,37 @@ def coarse_map(grid: TiledGrid, factor: int) -> tuple[np.ndarray, np.ndarray]:
     rows, cols = np.nonzero(grid.table >= 0)
     if rows.size == 0:
         return np.zeros((0, 0), np.float32), np.zeros(2)
-    ids = grid.table[rows, cols]
     k = ts // factor
-    blocks = grid.pool[ids].reshape(-1, k, factor, k, factor)
-    hi, lo = blocks.max(axis=(2, 4)), blocks.min(axis=(2, 4))
-    small = np.where(hi > 0, hi, lo)
     r0, c0 = rows.min(), cols.min()
     out = np.zeros(((rows.max() - r0 + 1) * k, (cols.max() - c0 + 1) * k), np.float32)
-    for tile, r, c in zip(small, rows - r0, cols - c0, strict=True):
-        out[r * k : (r + 1) * k, c * k : (c + 1) * k] = tile
+    _coarse_blocks(grid.pool, grid.table, factor, int(r0), int(c0), out)
     origin = np.array([(grid.tx0 + c0) * ts, (grid.ty0 + r0) * ts], float) * grid.resolution
     return out, origin
+
+
+@njit(cache=True, nogil=True)
+def _coarse_blocks(
+    pool: np.ndarray, table: np.ndarray, factor: int, r0: int, c0: int, out: np.ndarray
+) -> None:
+    """Each allocated tile's ``factor`` x ``factor`` blocks into ``out``: the block's largest
+    log-odds if positive, else its smallest. One pass over the tiles, no copy of the pool
+    (numpy's reduction over a 5-D view of the pool was most of a frame's time)."""
+    k = pool.shape[1] // factor
+    for r in range(table.shape[0]):
+        for c in range(table.shape[1]):
+            t = table[r, c]
+            if t < 0:
+                continue
+            for a in range(k):
+                for b in range(k):
+                    hi = -np.inf
+                    lo = np.inf
+                    for y in range(a * factor, (a + 1) * factor):
+                        for x in range(b * factor, (b + 1) * factor):
+                            v = pool[t, y, x]
+                            hi = max(hi, v)
+                            lo = min(lo, v)
+                    out[(r - r0) * k + a, (c - c0) * k + b] = hi if hi > 0 else lo
 
 
 def render_frame(

@@ -68,3 +68,29 @@ def test_video_is_h264_and_preview_is_animated_webp(tmp_path: Path) -> None:
     webp = write_preview(frames, tmp_path / "preview.webp")
     data = webp.read_bytes()
     assert data[:4] == b"RIFF" and data[8:12] == b"WEBP" and b"ANIM" in data[:100]
+
+
+def test_coarse_map_is_the_block_max_or_min_of_every_tile() -> None:
+    """The compiled reduction against numpy on a map of random log-odds in scattered tiles."""
+    rng = np.random.default_rng(2)
+    grid = TiledGrid(0.2, tile_size=16)
+    grid.reserve(-30, -30, 30, 30)
+    h, w = grid.table.shape
+    for ty, tx in zip(rng.integers(0, h, 40), rng.integers(0, w, 40), strict=True):
+        if grid.table[ty, tx] < 0:
+            grid.table[ty, tx] = grid.n_tiles
+            grid.pool[grid.n_tiles] = rng.choice([-2.0, -0.5, 0.0, 0.7, 3.0], (16, 16))
+            grid.n_tiles_arr[0] += 1
+    rows, cols = np.nonzero(grid.table >= 0)
+    for factor in (1, 2, 4, 16):
+        k = 16 // factor
+        blocks = grid.pool[grid.table[rows, cols]].reshape(-1, k, factor, k, factor)
+        hi, lo = blocks.max(axis=(2, 4)), blocks.min(axis=(2, 4))
+        want = np.zeros(((np.ptp(rows) + 1) * k, (np.ptp(cols) + 1) * k), np.float32)
+        small = np.where(hi > 0, hi, lo)
+        for tile, r, c in zip(small, rows - rows.min(), cols - cols.min(), strict=True):
+            want[r * k : (r + 1) * k, c * k : (c + 1) * k] = tile
+        got, origin = coarse_map(grid, factor)
+        assert np.array_equal(got, want)
+        corner = np.array([grid.tx0 + cols.min(), grid.ty0 + rows.min()]) * 16 * 0.2
+        assert np.allclose(origin, corner)
