@@ -113,6 +113,22 @@ class Stack:
             )
             self._wait(lambda log=log: "ready." in (self.root / log).read_text(errors="ignore"))
 
+    def peak_memory_mb(self) -> list[float]:
+        """Peak resident memory (VmHWM) of every process of each worker (Celery's parent
+        and its pool child), in MB: read before the workers stop."""
+        groups = {proc.pid for proc in self.workers}
+        peaks = []
+        for stat in Path("/proc").glob("[0-9]*/stat"):
+            try:
+                fields = stat.read_text().rsplit(")", 1)[1].split()
+                if int(fields[2]) in groups:  # the process group: one per worker session
+                    status = (stat.parent / "status").read_text()
+                    kb = next(x for x in status.splitlines() if x.startswith("VmHWM"))
+                    peaks.append(int(kb.split()[1]) / 1024)
+            except (OSError, StopIteration, IndexError, ValueError):
+                continue  # a process that ended meanwhile
+        return sorted(peaks, reverse=True)
+
     def stop_workers(self) -> None:
         for proc in self.workers:
             os.killpg(proc.pid, signal.SIGTERM)
@@ -199,6 +215,7 @@ def main() -> None:
                 for n in args.workers:
                     stack.start_workers(n)
                     r = run_job(client, str(dataset["id"]), Path(tmp) / f"out-{n}")
+                    r["peak_mb"] = stack.peak_memory_mb()
                     stack.stop_workers()
                     _report(n, r)
         finally:
@@ -213,6 +230,10 @@ def main() -> None:
     print(f"load: {Path('/proc/loadavg').read_text().split()[:3]}")
 
 
+def load() -> str:
+    return " ".join(Path("/proc/loadavg").read_text().split()[:3])
+
+
 def _report(n: int, r: dict[str, Any]) -> None:
     t = r["timings"]
     walls = ", ".join(f"{k} {v:.1f} s" for k, v in r["stage_wall_s"].items())
@@ -222,6 +243,8 @@ def _report(n: int, r: dict[str, Any]) -> None:
         f"   total (upload finished -> artefacts ready) {r['total_s']:.1f} s; "
         f"download {r['download_s']:.1f} s"
     )
+    peaks = ", ".join(f"{mb:.0f}" for mb in r["peak_mb"])
+    print(f"   peak memory (VmHWM) of the worker processes: {peaks} MB; load {load()}")
     figures = ", ".join(f"{k} {v:.1f}" for k, v in t.items() if isinstance(v, float))
     print(f"   summary timings_s: {figures}")
     engine = t.get("engine") or 0.0

@@ -507,27 +507,44 @@ class TextureMap:
         )
 
     def state_dict(self) -> dict[str, np.ndarray]:
-        keys = sorted(self.sums)
+        """The covered cells only (a part of a drive touches a few percent of its tiles'
+        cells: dense tiles made each fan-out part's checkpoint tens of MB): per tile in
+        key order, ``texture_offsets`` [t, t + 1) indexes ``texture_cells`` (flat cell in
+        the tile), ``texture_counts`` and ``texture_sums`` (RGB)."""
+        keys = sorted(self.counts)
+        cells = [np.flatnonzero(self.counts[k]) for k in keys]
+        offsets = np.zeros(len(keys) + 1, dtype=np.int64)
+        offsets[1:] = np.cumsum([c.size for c in cells])
+        counts = [np.zeros(0, np.int64)] + [
+            self.counts[k][c] for k, c in zip(keys, cells, strict=True)
+        ]
+        sums = [np.zeros((0, 3))] + [self.sums[k][c] for k, c in zip(keys, cells, strict=True)]
         return {
             "texture_resolution": np.array(self.resolution),
             "texture_tile": np.array(self.tile),
             "texture_keys": np.array(keys, dtype=np.int64).reshape(-1, 2),
-            "texture_sums": np.array([self.sums[k] for k in keys]).reshape(
-                -1, self.tile * self.tile, 3
-            ),
-            "texture_counts": np.array([self.counts[k] for k in keys]).reshape(
-                -1, self.tile * self.tile
-            ),
+            "texture_offsets": offsets,
+            "texture_cells": np.concatenate([np.zeros(0, np.int64), *cells]).astype(np.int32),
+            "texture_counts": np.concatenate(counts),
+            "texture_sums": np.concatenate(sums),
         }
 
     @staticmethod
     def from_state_dict(state: dict[str, np.ndarray]) -> TextureMap:
+        """A map from :meth:`state_dict` (also the dense per-tile form written before)."""
         tex = TextureMap(float(state["texture_resolution"]), int(state["texture_tile"]))
-        for key, s, c in zip(
-            state["texture_keys"], state["texture_sums"], state["texture_counts"], strict=True
-        ):
-            tex.sums[(int(key[0]), int(key[1]))] = s.copy()
-            tex.counts[(int(key[0]), int(key[1]))] = c.copy()
+        keys = [(int(k[0]), int(k[1])) for k in state["texture_keys"]]
+        if "texture_offsets" not in state:  # dense tiles
+            for key, s, c in zip(keys, state["texture_sums"], state["texture_counts"], strict=True):
+                tex.sums[key] = s.copy()
+                tex.counts[key] = c.copy()
+            return tex
+        offsets, cells = state["texture_offsets"], state["texture_cells"]
+        for t, key in enumerate(keys):
+            span = slice(int(offsets[t]), int(offsets[t + 1]))
+            tex._tile_counts(*key)  # allocates the tile
+            tex.counts[key][cells[span]] = state["texture_counts"][span]
+            tex.sums[key][cells[span]] = state["texture_sums"][span]
         return tex
 
 

@@ -159,3 +159,26 @@ def test_texture_is_a_running_mean_not_an_overwrite() -> None:
     assert origin == (i0 * 0.5, j0 * 0.5)
     again = TextureMap.from_state_dict(tex.state_dict())
     assert np.array_equal(again.mean_image()[0], image)
+
+
+def test_state_keeps_only_covered_cells_and_reads_the_dense_form() -> None:
+    """A part's checkpoint holds its covered cells, not whole tiles; the dense per-tile
+    form of earlier checkpoints still loads to the same map."""
+    rng = np.random.default_rng(6)
+    tex = TextureMap(0.1, tile_cells=64)
+    tex.add(rng.uniform(0, 30, (2000, 2)), rng.integers(0, 256, (2000, 3)).astype(np.float64))
+    state = tex.state_dict()
+    assert state["texture_cells"].size == tex.cells_covered() < 0.5 * 64 * 64 * len(tex.counts)
+    keys = sorted(tex.counts)
+    dense = {
+        "texture_resolution": np.array(0.1),
+        "texture_tile": np.array(64),
+        "texture_keys": np.array(keys),
+        "texture_sums": np.array([tex.sums[k] for k in keys]),
+        "texture_counts": np.array([tex.counts[k] for k in keys]),
+    }
+    for loaded in (TextureMap.from_state_dict(state), TextureMap.from_state_dict(dense)):
+        assert sorted(loaded.counts) == keys
+        for k in keys:
+            assert np.array_equal(loaded.counts[k], tex.counts[k])
+            assert np.array_equal(loaded.sums[k], tex.sums[k])
