@@ -3,7 +3,8 @@
 It holds the search's tables (yaw offsets, the Gaussian prior on offsets), the scratch the
 kernels write into (best score and offset per particle, the likelihood field's scores),
 and the two correlation models: counting scan points on occupied cells (``occupied``, or
-``known`` with the points on known cells only; ``kernels.correlate``) and the likelihood
+``known`` with the points on known cells only; ``search.correlate``, branch and bound, or
+``kernels.correlate``, exhaustive, the same answer: ``RunParams.search``) and the likelihood
 field (``field``; ``likelihood.correlate_field``). See ``RunParams.correlation``.
 """
 
@@ -11,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from slam_core import kernels, likelihood
+from slam_core import kernels, likelihood, search
 from slam_core.config import RunParams
 from slam_core.grid import TiledGrid
 
@@ -87,7 +88,8 @@ class ObservationModel:
         if p.correlation == "field":
             self._correlate_field(particles, points, support, grid)
         else:
-            kernels.correlate(
+            match = search.correlate if p.search == "multires" else kernels.correlate
+            match(
                 particles,
                 points,
                 self.yaw_offsets,
