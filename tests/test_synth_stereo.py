@@ -263,19 +263,18 @@ def test_render_traversal_agrees_with_the_lidar_ray_caster() -> None:
     )
     grid = build_grid(boxes, cell_m=4.0)
     tops = cell_tops(grid)
-    args = (boxes, grid.origin_x, grid.origin_y, grid.cell_m, grid.nx, grid.ny,
-            grid.cell_start, grid.cell_items)  # fmt: skip
+    args = grid.kernel_args()
     for _ in range(3000):
         ox, oy = rng.uniform(-90, 90, 2)
         oz = rng.uniform(0.5, 3.0)
         dx, dy, dz = rng.normal(size=3)
         norm = np.sqrt(dx * dx + dy * dy + dz * dz)
         dx, dy, dz = dx / norm, dy / norm, dz / norm
-        expected = cast_ray(ox, oy, oz, dx, dy, dz, 100.0, *args)
+        expected = cast_ray(ox, oy, oz, dx, dy, dz, 100.0, args)
         fx, fy = (ox - grid.origin_x) / grid.cell_m, (oy - grid.origin_y) / grid.cell_m
         inside = 0 <= fx < grid.nx and 0 <= fy < grid.ny
         sx, sy = (int(fx), int(fy)) if inside else (-1, -1)
-        t, k = trace(ox, oy, oz, dx, dy, dz, 100.0, *args, tops, sx, sy)
+        t, k = trace(ox, oy, oz, dx, dy, dz, 100.0, args, tops, sx, sy)
         assert t == pytest.approx(expected, rel=1e-9, abs=1e-9)
         if k >= 0:
             assert _hit_box(boxes, k, ox, oy, oz, dx, dy, dz) == pytest.approx(t, rel=1e-9)

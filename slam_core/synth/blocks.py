@@ -233,22 +233,49 @@ def _xy(items: list[tuple[float, float]], swap: bool) -> np.ndarray:
     return xy[:, ::-1] if swap else xy
 
 
-def fill_blocks(
+# fill(rng, sink, layout, blocks) -> puts a district's boxes on ``blocks`` into ``sink``
+Fill = Callable[[np.random.Generator, BoxCollector, StreetLayout, list[tuple[int, int]]], None]
+
+
+@dataclass(frozen=True)
+class Lots:
+    """A district of buildings on lots: ``block_rows`` draws the buildings of one block,
+    ``clutter`` is (parked cars per 100 m, pole spacing m) along its kerbs."""
+
+    block_rows: BlockRows
+    clutter: tuple[float, float]
+
+    def fill(
+        self,
+        rng: np.random.Generator,
+        sink: BoxCollector,
+        layout: StreetLayout,
+        blocks: list[tuple[int, int]],
+        keep_ew: KeepSide | None = None,
+        keep_ns: KeepSide | None = None,
+    ) -> None:
+        """The buildings on each of ``blocks`` (indices into the layout's spans), then
+        the clutter on the kerbs ``keep_*`` select (all when None)."""
+        spans = [(layout.spans_x[i], layout.spans_y[j]) for i, j in blocks]
+        rows = [row for sx, sy in spans for row in self.block_rows(rng, sx, sy)]
+        sink.add_rects(np.array(rows, dtype=np.float64))
+        add_clutter(rng, sink, layout, *self.clutter, keep_ew, keep_ns)
+
+
+def build_world(
     rng: np.random.Generator,
-    sink: BoxCollector,
-    layout: StreetLayout,
-    blocks: list[tuple[int, int]],
-    block_rows: BlockRows,
-    clutter: tuple[float, float],
-    keep_ew: KeepSide | None = None,
-    keep_ns: KeepSide | None = None,
-) -> None:
-    """The buildings ``block_rows`` draws on each of ``blocks`` (indices into the
-    layout's spans), then ``clutter`` (parked cars per 100 m, pole spacing m) on the
-    kerbs ``keep_*`` select (all when None)."""
-    rows = [row for i, j in blocks for row in block_rows(rng, layout.spans_x[i], layout.spans_y[j])]
-    sink.add_rects(np.array(rows, dtype=np.float64))
-    add_clutter(rng, sink, layout, *clutter, keep_ew, keep_ns)
+    blocks: tuple[int, int],
+    spacing_m: tuple[float, float],
+    width_m: tuple[float, float],
+    edges_m: tuple[float, float],
+    fill: Fill,
+) -> City:
+    """A one-district world: a :func:`random_layout` (``edges_m``: sidewalk and outer band
+    widths) with ``fill`` on all its blocks."""
+    layout = random_layout(rng, blocks, spacing_m, width_m, *edges_m)
+    sink = BoxCollector()
+    fill(rng, sink, layout, all_blocks(layout))
+    return sink.city(layout)
 
 
 def add_clutter(

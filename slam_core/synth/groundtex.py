@@ -53,6 +53,11 @@ _PAINT_RGB = np.array([[150, 62, 58], [72, 128, 84], [70, 90, 140]], dtype=np.fl
 _WHITE = (228.0, 228.0, 222.0)
 
 
+# A GroundLayout as numba takes it (a dataclass cannot be passed in): street_x, width_x,
+# street_y, width_y, sidewalk_m, kerb_m, seed.
+GroundArgs = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, float, int]
+
+
 @dataclass(frozen=True)
 class GroundLayout:
     """What the ground pattern depends on.
@@ -92,6 +97,13 @@ class GroundLayout:
         return GroundLayout(
             city.street_x, city.width_x, city.street_y, city.width_y, sidewalk_m, seed
         )
+
+    def kernel_args(self) -> GroundArgs:
+        """The layout as the compiled functions take it (see ``GroundArgs``)."""
+        return (
+            self.street_x, self.width_x, self.street_y, self.width_y,
+            float(self.sidewalk_m), float(self.kerb_m), int(self.seed),
+        )  # fmt: skip
 
     def to_json(self) -> dict[str, Any]:
         """Plain JSON-able dict; :meth:`from_json` rebuilds the identical layout."""
@@ -286,16 +298,11 @@ def ground_rgb(
     x: float,
     y: float,
     fp: float,
-    street_x: np.ndarray,
-    width_x: np.ndarray,
-    street_y: np.ndarray,
-    width_y: np.ndarray,
-    sidewalk: float,
-    kerb: float,
-    seed: int,
+    ground: GroundArgs,
 ) -> tuple[float, float, float, int]:
     """Ground colour (r, g, b in 0..255) at world (x, y) metres averaged over a footprint
     of ``fp`` metres, and the ground kind at the point (LOT, SIDEWALK, KERB, ROAD)."""
+    street_x, width_x, street_y, width_y, sidewalk, kerb, seed = ground
     i = _nearest(x, street_x)
     j = _nearest(y, street_y)
     ax, hx = x - street_x[i], 0.5 * width_x[i]  # across the north-south street i
@@ -416,20 +423,13 @@ def ground_rgb(
 def _ground_many(
     xy: np.ndarray,
     fp: float,
-    street_x: np.ndarray,
-    width_x: np.ndarray,
-    street_y: np.ndarray,
-    width_y: np.ndarray,
-    sidewalk: float,
-    kerb: float,
-    seed: int,
+    ground: GroundArgs,
 ) -> tuple[np.ndarray, np.ndarray]:
     n = xy.shape[0]
     rgb = np.empty((n, 3), np.float64)
     kinds = np.empty(n, np.int8)
     for p in nb.prange(n):
-        r, g, b, kind = ground_rgb(xy[p, 0], xy[p, 1], fp, street_x, width_x, street_y,
-                                   width_y, sidewalk, kerb, seed)  # fmt: skip
+        r, g, b, kind = ground_rgb(xy[p, 0], xy[p, 1], fp, ground)
         rgb[p, 0], rgb[p, 1], rgb[p, 2] = r, g, b
         kinds[p] = kind
     return rgb, kinds
@@ -443,9 +443,7 @@ def _evaluate(
         raise GeometryError(f"ground points must be (N, 2), got {points.shape}")
     if not footprint_m >= 0:
         raise GeometryError("footprint_m must be >= 0")
-    return _ground_many(points, float(footprint_m), layout.street_x, layout.width_x,
-                        layout.street_y, layout.width_y, float(layout.sidewalk_m),
-                        float(layout.kerb_m), int(layout.seed))  # fmt: skip
+    return _ground_many(points, float(footprint_m), layout.kernel_args())
 
 
 def ground_colour(xy: np.ndarray, layout: GroundLayout, footprint_m: float = 0.0) -> np.ndarray:
@@ -468,13 +466,7 @@ def _raster(
     i0: int,
     j0: int,
     res: float,
-    street_x: np.ndarray,
-    width_x: np.ndarray,
-    street_y: np.ndarray,
-    width_y: np.ndarray,
-    sidewalk: float,
-    kerb: float,
-    seed: int,
+    ground: GroundArgs,
 ) -> tuple[np.ndarray, np.ndarray]:
     h, w = known.shape  # rows = j (y up), columns = i (x)
     rgb = np.zeros((h, w, 3), np.uint8)
@@ -485,8 +477,7 @@ def _raster(
             if not known[row, col]:
                 continue
             x = (i0 + col + 0.5) * res
-            r, g, b, kind = ground_rgb(x, y, res, street_x, width_x, street_y, width_y,
-                                       sidewalk, kerb, seed)  # fmt: skip
+            r, g, b, kind = ground_rgb(x, y, res, ground)
             rgb[row, col, 0] = min(max(round(r), 0), 255)
             rgb[row, col, 1] = min(max(round(g), 0), 255)
             rgb[row, col, 2] = min(max(round(b), 0), 255)
@@ -520,11 +511,7 @@ def truth_texture(
                   thickness=1, lineType=cv2.LINE_8, shift=shift)  # fmt: skip
     distance = cv2.distanceTransform(canvas, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     known = distance * resolution_m <= band_m
-    rgb, road = _raster(
-        known, int(lo[0]), int(lo[1]), float(resolution_m), layout.street_x, layout.width_x,
-        layout.street_y, layout.width_y, float(layout.sidewalk_m), float(layout.kerb_m),
-        int(layout.seed),
-    )  # fmt: skip
+    rgb, road = _raster(known, int(lo[0]), int(lo[1]), float(resolution_m), layout.kernel_args())
     return GroundTruthTexture(
         rgb=np.ascontiguousarray(rgb[::-1]),
         road=np.ascontiguousarray(road[::-1]),

@@ -20,6 +20,11 @@ from slam_core.errors import GeometryError
 BOX_COLUMNS = 8
 
 
+# A BoxGrid as numba takes it (a dataclass cannot be passed in): boxes, origin_x,
+# origin_y, cell_m, nx, ny, cell_start, cell_items.
+GridArgs = tuple[np.ndarray, float, float, float, int, int, np.ndarray, np.ndarray]
+
+
 @dataclass(frozen=True)
 class BoxGrid:
     """Boxes and their 2D acceleration grid.
@@ -37,6 +42,13 @@ class BoxGrid:
     ny: int
     cell_start: np.ndarray
     cell_items: np.ndarray
+
+    def kernel_args(self) -> GridArgs:
+        """The grid as the compiled functions take it (see ``GridArgs``)."""
+        return (
+            self.boxes, self.origin_x, self.origin_y, self.cell_m, self.nx, self.ny,
+            self.cell_start, self.cell_items,
+        )  # fmt: skip
 
 
 def box_table(
@@ -101,11 +113,65 @@ def _slab(o: float, d: float, lo: float, hi: float, t0: float, t1: float) -> tup
         if o < lo or o > hi:
             return 1.0, 0.0
         return t0, t1
-    ta = (lo - o) / d
-    tb = (hi - o) / d
+    return narrow(t0, t1, (lo - o) / d, (hi - o) / d)
+
+
+@nb.njit(cache=True, inline="always")
+def narrow(t0: float, t1: float, ta: float, tb: float) -> tuple[float, float]:
+    """[t0, t1] cut to the slab the ray is in between distances ta and tb (either order)."""
     if ta > tb:
         ta, tb = tb, ta
     return max(t0, ta), min(t1, tb)
+
+
+@nb.njit(cache=True, inline="always")
+def entry_cell(
+    px: float, py: float, origin_x: float, origin_y: float, cell_m: float, nx: int, ny: int
+) -> tuple[int, int]:
+    """The grid cell (ix, iy) of the point (px, py), clamped into the grid (a ray's entry)."""
+    ix = min(max(int(np.floor((px - origin_x) / cell_m)), 0), nx - 1)
+    iy = min(max(int(np.floor((py - origin_y) / cell_m)), 0), ny - 1)
+    return ix, iy
+
+
+@nb.njit(cache=True, inline="always")
+def first_borders(
+    ix: int, iy: int, dx: float, dy: float, origin_x: float, origin_y: float, cell_m: float
+) -> tuple[float, float]:
+    """The x and y of the first cell borders ahead of a ray in cell (ix, iy), heading d."""
+    border_x = origin_x + (ix + (1 if dx > 0 else 0)) * cell_m
+    border_y = origin_y + (iy + (1 if dy > 0 else 0)) * cell_m
+    return border_x, border_y
+
+
+@nb.njit(cache=True, inline="always")
+def _borders(o: float, d: float, border: float, cell_m: float) -> tuple[float, float]:
+    # Along one axis: the distance to the first cell ``border`` ahead and between borders.
+    if abs(d) > 1e-12:
+        return (border - o) / d, cell_m / abs(d)
+    return np.inf, np.inf
+
+
+@nb.njit(cache=True, inline="always")
+def next_cell(
+    ix: int,
+    iy: int,
+    t_max_x: float,
+    t_max_y: float,
+    step_x: int,
+    step_y: int,
+    t_delta_x: float,
+    t_delta_y: float,
+    nx: int,
+    ny: int,
+) -> tuple[int, int, float, float, bool]:
+    """One Amanatides-Woo step into the next cell along the ray: the new (ix, iy), the
+    distances to its next x and y cell borders, and whether it is still inside the grid."""
+    if t_max_x < t_max_y:
+        ix += step_x
+        return ix, iy, t_max_x + t_delta_x, t_max_y, 0 <= ix < nx
+    iy += step_y
+    return ix, iy, t_max_x, t_max_y + t_delta_y, 0 <= iy < ny
 
 
 @nb.njit(cache=True)
@@ -134,16 +200,10 @@ def cast_ray(
     dy: float,
     dz: float,
     max_range: float,
-    boxes: np.ndarray,
-    origin_x: float,
-    origin_y: float,
-    cell_m: float,
-    nx: int,
-    ny: int,
-    cell_start: np.ndarray,
-    cell_items: np.ndarray,
+    grid: GridArgs,
 ) -> float:
     """Distance along the unit direction d from o to the first surface, or 0.0 past max_range."""
+    boxes, origin_x, origin_y, cell_m, nx, ny, cell_start, cell_items = grid
     best = np.inf
     if dz < -1e-12 and oz > 0.0:
         best = -oz / dz  # ground plane z = 0
@@ -154,24 +214,12 @@ def cast_ray(
     t_in, t_out = _slab(oy, dy, origin_y, gy1, t_in, t_out)
     if t_in <= t_out and cell_items.shape[0] > 0:
         px, py = ox + t_in * dx, oy + t_in * dy
-        ix = min(max(int(np.floor((px - origin_x) / cell_m)), 0), nx - 1)
-        iy = min(max(int(np.floor((py - origin_y) / cell_m)), 0), ny - 1)
+        ix, iy = entry_cell(px, py, origin_x, origin_y, cell_m, nx, ny)
         step_x = 1 if dx > 0 else -1
         step_y = 1 if dy > 0 else -1
-        if abs(dx) > 1e-12:
-            next_x = origin_x + (ix + (1 if dx > 0 else 0)) * cell_m
-            t_max_x = (next_x - ox) / dx
-            t_delta_x = cell_m / abs(dx)
-        else:
-            t_max_x = np.inf
-            t_delta_x = np.inf
-        if abs(dy) > 1e-12:
-            next_y = origin_y + (iy + (1 if dy > 0 else 0)) * cell_m
-            t_max_y = (next_y - oy) / dy
-            t_delta_y = cell_m / abs(dy)
-        else:
-            t_max_y = np.inf
-            t_delta_y = np.inf
+        border_x, border_y = first_borders(ix, iy, dx, dy, origin_x, origin_y, cell_m)
+        t_max_x, t_delta_x = _borders(ox, dx, border_x, cell_m)
+        t_max_y, t_delta_y = _borders(oy, dy, border_y, cell_m)
         while True:
             cell = iy * nx + ix
             for j in range(cell_start[cell], cell_start[cell + 1]):
@@ -182,16 +230,11 @@ def cast_ray(
             # A hit before this cell's exit cannot be beaten by boxes in later cells.
             if best <= t_leave or t_leave >= t_out:
                 break
-            if t_max_x < t_max_y:
-                ix += step_x
-                t_max_x += t_delta_x
-                if ix < 0 or ix >= nx:
-                    break
-            else:
-                iy += step_y
-                t_max_y += t_delta_y
-                if iy < 0 or iy >= ny:
-                    break
+            ix, iy, t_max_x, t_max_y, inside = next_cell(
+                ix, iy, t_max_x, t_max_y, step_x, step_y, t_delta_x, t_delta_y, nx, ny
+            )
+            if not inside:
+                break
     if best > max_range:
         return 0.0
     return best
@@ -203,14 +246,7 @@ def _cast_scans(
     beam_dirs: np.ndarray,
     mount: np.ndarray,
     max_range: float,
-    boxes: np.ndarray,
-    origin_x: float,
-    origin_y: float,
-    cell_m: float,
-    nx: int,
-    ny: int,
-    cell_start: np.ndarray,
-    cell_items: np.ndarray,
+    grid: GridArgs,
 ) -> np.ndarray:
     n_scans, n_beams = poses.shape[0], beam_dirs.shape[0]
     out = np.empty((n_scans, n_beams), np.float64)
@@ -222,10 +258,7 @@ def _cast_scans(
         for b in range(n_beams):
             dx = c * beam_dirs[b, 0] - s * beam_dirs[b, 1]
             dy = s * beam_dirs[b, 0] + c * beam_dirs[b, 1]
-            out[i, b] = cast_ray(
-                ox, oy, oz, dx, dy, beam_dirs[b, 2], max_range, boxes,
-                origin_x, origin_y, cell_m, nx, ny, cell_start, cell_items,
-            )  # fmt: skip
+            out[i, b] = cast_ray(ox, oy, oz, dx, dy, beam_dirs[b, 2], max_range, grid)
     return out
 
 
@@ -260,7 +293,4 @@ def cast_scans(
         raise GeometryError(f"poses must be (S, 3), got {poses.shape}")
     if beam_dirs.ndim != 2 or beam_dirs.shape[1] != 3 or mount.shape != (3,):
         raise GeometryError("beam_dirs must be (B, 3) and mount (3,)")
-    return _cast_scans(
-        poses, beam_dirs, mount, float(max_range), grid.boxes, grid.origin_x, grid.origin_y,
-        grid.cell_m, grid.nx, grid.ny, grid.cell_start, grid.cell_items,
-    )  # fmt: skip
+    return _cast_scans(poses, beam_dirs, mount, float(max_range), grid.kernel_args())

@@ -33,6 +33,7 @@ import numpy as np
 from slam_core.calibration import Calibration, CameraModel
 from slam_core.errors import GeometryError, ParameterError
 from slam_core.synth.groundtex import (
+    GroundArgs,
     GroundLayout,
     band,
     ground_rgb,
@@ -41,7 +42,7 @@ from slam_core.synth.groundtex import (
     unit,
     value_noise,
 )
-from slam_core.synth.raycast import BoxGrid
+from slam_core.synth.raycast import BoxGrid, GridArgs, entry_cell, first_borders, narrow, next_cell
 from slam_core.synth.world import BUILDING, PARKED_CAR, POLE, TREE, City
 
 # Sun direction (world frame, towards the sun): azimuth 0.8 rad from +x, elevation 0.6 rad.
@@ -194,11 +195,17 @@ def _slab_inv(
         if o < lo or o > hi:
             return 1.0, 0.0
         return t0, t1
-    ta = (lo - o) * inv
-    tb = (hi - o) * inv
-    if ta > tb:
-        ta, tb = tb, ta
-    return max(t0, ta), min(t1, tb)
+    return narrow(t0, t1, (lo - o) * inv, (hi - o) * inv)
+
+
+@nb.njit(cache=True, inline="always", error_model="numpy")
+def _borders_inv(
+    o: float, d: float, inv: float, border: float, cell_m: float
+) -> tuple[float, float]:
+    # raycast._borders with the reciprocal of d given.
+    if abs(d) >= 1e-12:
+        return (border - o) * inv, cell_m * abs(inv)
+    return np.inf, np.inf
 
 
 @nb.njit(cache=True, inline="always", error_model="numpy")
@@ -243,14 +250,7 @@ def trace(
     dy: float,
     dz: float,
     max_distance: float,
-    boxes: np.ndarray,
-    origin_x: float,
-    origin_y: float,
-    cell_m: float,
-    nx: int,
-    ny: int,
-    cell_start: np.ndarray,
-    cell_items: np.ndarray,
+    grid: GridArgs,
     tops: np.ndarray,
     start_x: int = -1,
     start_y: int = -1,
@@ -264,6 +264,7 @@ def trace(
     ``start_y``: the grid cell holding o when o is inside the grid (shared by all rays of
     a camera, so found once), else -1.
     """
+    boxes, origin_x, origin_y, cell_m, nx, ny, cell_start, cell_items = grid
     idx = 1.0 / dx if abs(dx) >= 1e-12 else 0.0
     idy = 1.0 / dy if abs(dy) >= 1e-12 else 0.0
     idz = 1.0 / dz if abs(dz) >= 1e-12 else 0.0
@@ -279,19 +280,13 @@ def trace(
         t_in, t_out = _slab_inv(ox, dx, idx, origin_x, gx1, 0.0, t_end)
         t_in, t_out = _slab_inv(oy, dy, idy, origin_y, gy1, t_in, t_out)
         px, py = ox + t_in * dx, oy + t_in * dy
-        ix = min(max(int(np.floor((px - origin_x) / cell_m)), 0), nx - 1)
-        iy = min(max(int(np.floor((py - origin_y) / cell_m)), 0), ny - 1)
+        ix, iy = entry_cell(px, py, origin_x, origin_y, cell_m, nx, ny)
     if t_in <= t_out and cell_items.shape[0] > 0:
         step_x = 1 if dx > 0 else -1
         step_y = 1 if dy > 0 else -1
-        t_max_x, t_delta_x = np.inf, np.inf
-        if abs(dx) >= 1e-12:
-            t_max_x = (origin_x + (ix + (1 if dx > 0 else 0)) * cell_m - ox) * idx
-            t_delta_x = cell_m * abs(idx)
-        t_max_y, t_delta_y = np.inf, np.inf
-        if abs(dy) >= 1e-12:
-            t_max_y = (origin_y + (iy + (1 if dy > 0 else 0)) * cell_m - oy) * idy
-            t_delta_y = cell_m * abs(idy)
+        border_x, border_y = first_borders(ix, iy, dx, dy, origin_x, origin_y, cell_m)
+        t_max_x, t_delta_x = _borders_inv(ox, dx, idx, border_x, cell_m)
+        t_max_y, t_delta_y = _borders_inv(oy, dy, idy, border_y, cell_m)
         t_cell = t_in
         while True:
             cell = iy * nx + ix
@@ -307,16 +302,11 @@ def trace(
             if best <= t_leave or t_leave >= t_out:
                 break
             t_cell = t_leave
-            if t_max_x < t_max_y:
-                ix += step_x
-                t_max_x += t_delta_x
-                if ix < 0 or ix >= nx:
-                    break
-            else:
-                iy += step_y
-                t_max_y += t_delta_y
-                if iy < 0 or iy >= ny:
-                    break
+            ix, iy, t_max_x, t_max_y, inside = next_cell(
+                ix, iy, t_max_x, t_max_y, step_x, step_y, t_delta_x, t_delta_y, nx, ny
+            )
+            if not inside:
+                break
     if best > max_distance:
         return 0.0, -1
     return best, hit
@@ -397,28 +387,17 @@ def _render(
     max_distance: float,
     noise_std: float,
     noise_seed: int,
-    boxes: np.ndarray,
-    origin_x: float,
-    origin_y: float,
-    cell_m: float,
-    nx: int,
-    ny: int,
-    cell_start: np.ndarray,
-    cell_items: np.ndarray,
+    grid: GridArgs,
     tops: np.ndarray,
     box_rgb: np.ndarray,
     window_rgb: np.ndarray,
     box_pattern: np.ndarray,
     kinds: np.ndarray,
     sun: np.ndarray,
-    street_x: np.ndarray,
-    width_x: np.ndarray,
-    street_y: np.ndarray,
-    width_y: np.ndarray,
-    sidewalk: float,
-    kerb: float,
-    ground_seed: int,
+    ground: GroundArgs,
 ) -> np.ndarray:
+    boxes, origin_x, origin_y, cell_m, nx, ny, _, _ = grid
+    ground_seed = ground[6]
     out = np.empty((2, height, width, 3), np.uint8)
     c, s = np.cos(pose[2]), np.sin(pose[2])
     z_top = 0.0
@@ -443,8 +422,7 @@ def _render(
                 limit = min(limit, (z_top - oz) / dz)
             t, k = 0.0, -1
             if limit > 0.0:
-                t, k = trace(ox, oy, oz, dx, dy, dz, limit, boxes, origin_x, origin_y, cell_m,
-                             nx, ny, cell_start, cell_items, tops, start_x, start_y)  # fmt: skip
+                t, k = trace(ox, oy, oz, dx, dy, dz, limit, grid, tops, start_x, start_y)
             if t <= 0.0:
                 if dz < 0.0:  # ground beyond the render distance: haze
                     r, g, b = _SKY_HORIZON
@@ -459,8 +437,7 @@ def _render(
                     # Ground: average over the pixel's footprint (geometric mean of its
                     # across and along extents, t a and t a / |dz|).
                     footprint = t * pixel_angle / np.sqrt(max(-dz, 1e-3))
-                    r, g, b, _ = ground_rgb(px, py, footprint, street_x, width_x, street_y,
-                                            width_y, sidewalk, kerb, ground_seed)  # fmt: skip
+                    r, g, b, _ = ground_rgb(px, py, footprint, ground)
                 else:
                     r, g, b = _box_rgb(k, px, py, pz, t * pixel_angle, boxes, box_rgb,
                                        window_rgb, box_pattern, kinds, sun,
@@ -497,17 +474,14 @@ def render_pair(
         raise GeometryError(f"pose must be a finite (3,) [x, y, yaw], got {pose.shape}")
     if look.box_rgb.shape[0] != grid.boxes.shape[0]:
         raise GeometryError("the scene look describes a different set of boxes")
-    g = look.ground
     # Rows differ a lot in cost (sky vs. street): hand them out in small chunks so a
     # thread that the OS deschedules does not hold up the frame.
     with nb.parallel_chunksize(16):
         return _render(
             rays.directions, rays.origins, pose, rays.height, rays.width, rays.pixel_angle,
-            float(max_distance_m), float(noise_std), int(noise_seed), grid.boxes, grid.origin_x,
-            grid.origin_y, grid.cell_m, grid.nx, grid.ny, grid.cell_start, grid.cell_items,
+            float(max_distance_m), float(noise_std), int(noise_seed), grid.kernel_args(),
             cell_tops(grid), look.box_rgb, look.window_rgb, look.box_pattern, look.kinds, SUN,
-            g.street_x, g.width_x, g.street_y, g.width_y, float(g.sidewalk_m), float(g.kerb_m),
-            int(g.seed),
+            look.ground.kernel_args(),
         )  # fmt: skip
 
 

@@ -12,15 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from slam_core.synth.blocks import (
-    BoxCollector,
-    KeepSide,
-    Row,
-    StreetLayout,
-    all_blocks,
-    fill_blocks,
-    random_layout,
-)
+from slam_core.synth.blocks import Lots, Row, build_world
 from slam_core.synth.config import SynthConfig
 from slam_core.synth.world import City
 
@@ -63,29 +55,18 @@ def city_block(
     return out
 
 
-def fill_city(
-    rng: np.random.Generator,
-    sink: BoxCollector,
-    layout: StreetLayout,
-    blocks: list[tuple[int, int]],
-    config: SynthConfig,
-    keep_ew: KeepSide | None = None,
-    keep_ns: KeepSide | None = None,
-) -> None:
-    """City lots on ``blocks``, parked cars and poles on the kerbs ``keep_*`` select."""
-    fill_blocks(
-        rng, sink, layout, blocks, lambda r, sx, sy: city_block(r, sx, sy, config),
-        (config.parked_cars_per_100m, config.pole_spacing_m), keep_ew, keep_ns,
-    )  # fmt: skip
+def city_lots(config: SynthConfig) -> Lots:
+    """City lots (``city_block``), parked cars and poles at ``config``'s densities."""
+    return Lots(
+        lambda r, sx, sy: city_block(r, sx, sy, config),
+        (config.parked_cars_per_100m, config.pole_spacing_m),
+    )
 
 
 def build_city(rng: np.random.Generator, config: SynthConfig) -> City:
     """A random city from ``config``'s street, lot and clutter settings."""
-    layout = random_layout(
+    return build_world(
         rng, (config.blocks_x, config.blocks_y), (config.block_min_m, config.block_max_m),
-        (config.street_width_min_m, config.street_width_max_m), config.sidewalk_m,
-        config.outer_band_m,
+        (config.street_width_min_m, config.street_width_max_m),
+        (config.sidewalk_m, config.outer_band_m), city_lots(config).fill,
     )  # fmt: skip
-    sink = BoxCollector()
-    fill_city(rng, sink, layout, all_blocks(layout), config)
-    return sink.city(layout)

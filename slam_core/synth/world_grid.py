@@ -15,15 +15,7 @@ from typing import Any
 import numpy as np
 
 from slam_core.errors import ParameterError
-from slam_core.synth.blocks import (
-    BoxCollector,
-    KeepSide,
-    Row,
-    StreetLayout,
-    all_blocks,
-    fill_blocks,
-    random_layout,
-)
+from slam_core.synth.blocks import Lots, Row, build_world
 from slam_core.synth.config import SynthConfig
 from slam_core.synth.world import City
 
@@ -98,20 +90,12 @@ def grid_block(
     return rows
 
 
-def fill_grid(
-    rng: np.random.Generator,
-    sink: BoxCollector,
-    layout: StreetLayout,
-    blocks: list[tuple[int, int]],
-    style: GridStyle,
-    keep_ew: KeepSide | None = None,
-    keep_ns: KeepSide | None = None,
-) -> None:
-    """Facade rings on ``blocks``, sparse clutter on the kerbs ``keep_*`` select."""
-    fill_blocks(
-        rng, sink, layout, blocks, lambda r, sx, sy: grid_block(r, sx, sy, style),
-        (style.parked_cars_per_100m, style.pole_spacing_m), keep_ew, keep_ns,
-    )  # fmt: skip
+def grid_lots(style: GridStyle) -> Lots:
+    """Facade rings (``grid_block``) and sparse clutter at ``style``'s densities."""
+    return Lots(
+        lambda r, sx, sy: grid_block(r, sx, sy, style),
+        (style.parked_cars_per_100m, style.pole_spacing_m),
+    )
 
 
 def build_grid_world(
@@ -119,10 +103,8 @@ def build_grid_world(
 ) -> City:
     """A grid world: sidewalk and outer band from ``config``, the rest from ``style``."""
     style = style or GridStyle()
+    edges = (config.sidewalk_m, config.outer_band_m)
     blocks = (style.blocks_x, style.blocks_y)
-    layout = random_layout(
-        rng, blocks, style.block_m, style.street_width_m, config.sidewalk_m, config.outer_band_m
+    return build_world(
+        rng, blocks, style.block_m, style.street_width_m, edges, grid_lots(style).fill
     )
-    sink = BoxCollector()
-    fill_grid(rng, sink, layout, all_blocks(layout), style)
-    return sink.city(layout)

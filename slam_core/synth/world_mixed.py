@@ -17,8 +17,8 @@ from slam_core.errors import ParameterError
 from slam_core.synth.blocks import BoxCollector, KeepSide, street_layout
 from slam_core.synth.config import SynthConfig
 from slam_core.synth.world import City
-from slam_core.synth.world_city import fill_city
-from slam_core.synth.world_grid import GridStyle, fill_grid
+from slam_core.synth.world_city import city_lots
+from slam_core.synth.world_grid import GridStyle, grid_lots
 from slam_core.synth.world_suburb import SuburbStyle, fill_suburb
 
 Interval = tuple[float, float]
@@ -86,9 +86,9 @@ def build_mixed(
         blocks = [(i, j) for i in sorted(columns) for j in rows_j]
         keep_ew, keep_ns = _keep_columns(columns)
         if name == "city":
-            fill_city(rng, sink, layout, blocks, config, keep_ew, keep_ns)
+            city_lots(config).fill(rng, sink, layout, blocks, keep_ew, keep_ns)
         elif name == "grid":
-            fill_grid(rng, sink, layout, blocks, grid, keep_ew, keep_ns)
+            grid_lots(grid).fill(rng, sink, layout, blocks, keep_ew, keep_ns)
         else:
             fill_suburb(rng, sink, layout, blocks, suburb, config.sidewalk_m)
     return sink.city(layout), column_style

@@ -19,8 +19,7 @@ from slam_core.synth.blocks import (
     BoxCollector,
     StreetLayout,
     add_clutter,
-    all_blocks,
-    random_layout,
+    build_world,
 )
 from slam_core.synth.config import SynthConfig
 from slam_core.synth.world import City
@@ -211,11 +210,10 @@ def build_suburb(
     rng: np.random.Generator, config: SynthConfig, style: SuburbStyle | None = None
 ) -> City:
     """A suburb world: sidewalk and outer band from ``config``, the rest from ``style``."""
-    style = style or SuburbStyle()
-    blocks = (style.blocks_x, style.blocks_y)
-    layout = random_layout(
-        rng, blocks, style.block_m, style.street_width_m, config.sidewalk_m, config.outer_band_m
-    )
-    sink = BoxCollector()
-    fill_suburb(rng, sink, layout, all_blocks(layout), style, config.sidewalk_m)
-    return sink.city(layout)
+    suburb = style or SuburbStyle()
+    edges = (config.sidewalk_m, config.outer_band_m)
+    blocks = (suburb.blocks_x, suburb.blocks_y)
+    return build_world(
+        rng, blocks, suburb.block_m, suburb.street_width_m, edges,
+        lambda r, sink, layout, on: fill_suburb(r, sink, layout, on, suburb, config.sidewalk_m),
+    )  # fmt: skip
