@@ -9,20 +9,15 @@ from typing import Any, cast
 
 import redis
 
-from service.jobs_store import _EXTEND, _RELEASE, _decode, _encode, new_id, now_iso
+from service.jobs_store import _EXTEND, _RELEASE, now_iso
+from service.records import RecordStore, encode, new_id
 
 
-class DatasetStore:
-    def __init__(self, client: redis.Redis) -> None:
-        self.r = client
+class DatasetStore(RecordStore):
+    """Registered datasets, indexed per key by registration time."""
 
-    @staticmethod
-    def key(dataset_id: str) -> str:
-        return f"slam:dataset:{dataset_id}"
-
-    @staticmethod
-    def owner_index(owner: str) -> str:
-        return f"slam:datasets:owner:{owner}"
+    prefix = "slam:dataset"
+    kind = "dataset"
 
     @staticmethod
     def new_id() -> str:
@@ -31,20 +26,9 @@ class DatasetStore:
     def register(self, record: dict[str, Any]) -> None:
         """Make a fully unpacked and validated dataset visible (the last step of an upload)."""
         pipe = self.r.pipeline()
-        pipe.hset(self.key(record["id"]), mapping=_encode(record))
+        pipe.hset(self.key(record["id"]), mapping=encode(record))
         pipe.zadd(self.owner_index(record["owner"]), {record["id"]: time.time()})
         pipe.execute()
-
-    def get(self, dataset_id: str) -> dict[str, Any] | None:
-        raw = cast(dict[str, str], self.r.hgetall(self.key(dataset_id)))
-        return _decode(raw) if raw else None
-
-    def for_owner(self, owner: str) -> list[dict[str, Any]]:
-        ids = cast(list[str], self.r.zrevrange(self.owner_index(owner), 0, -1))
-        pipe = self.r.pipeline()
-        for dataset_id in ids:
-            pipe.hgetall(self.key(dataset_id))
-        return [_decode(raw) for raw in pipe.execute() if raw]
 
     def count(self, owner: str) -> int:
         return int(self.r.zcard(self.owner_index(owner)))
@@ -60,16 +44,15 @@ class DatasetStore:
         pipe.execute()
 
 
-class UploadStore:
+class UploadStore(RecordStore):
     """Chunked uploads in progress. The bytes received so far are the file's size on disk."""
 
-    def __init__(self, client: redis.Redis, ttl_s: int) -> None:
-        self.r = client
-        self.ttl_s = ttl_s
+    prefix = "slam:upload"
+    kind = "upload"
 
-    @staticmethod
-    def key(upload_id: str) -> str:
-        return f"slam:upload:{upload_id}"
+    def __init__(self, client: redis.Redis, ttl_s: int) -> None:
+        super().__init__(client)
+        self.ttl_s = ttl_s
 
     def create(self, *, owner: str, name: str, size: int, sha256: str | None) -> dict[str, Any]:
         record: dict[str, Any] = {
@@ -81,26 +64,17 @@ class UploadStore:
             "created_at": now_iso(),
         }
         pipe = self.r.pipeline()
-        pipe.hset(self.key(record["id"]), mapping=_encode(record))
+        pipe.hset(self.key(record["id"]), mapping=encode(record))
         pipe.expire(self.key(record["id"]), self.ttl_s)
         pipe.zadd(self.owner_index(owner), {record["id"]: time.time() + self.ttl_s})
         pipe.execute()
         return record
 
-    @staticmethod
-    def owner_index(owner: str) -> str:
-        """Open uploads of a key, scored by when their record expires."""
-        return f"slam:uploads:owner:{owner}"
-
     def open_uploads(self, owner: str) -> list[dict[str, Any]]:
         """The key's unfinished uploads (expired ones are dropped from the index first)."""
         index = self.owner_index(owner)
         self.r.zremrangebyscore(index, "-inf", time.time())
-        ids = cast(list[str], self.r.zrange(index, 0, -1))
-        pipe = self.r.pipeline()
-        for upload_id in ids:
-            pipe.hgetall(self.key(upload_id))
-        records = [_decode(raw) for raw in pipe.execute() if raw]
+        records = self.get_many(cast(list[str], self.r.zrange(index, 0, -1)))
         return [r for r in records if not r.get("dataset_id")]
 
     def mark_committed(self, upload_id: str, owner: str, dataset_id: str) -> None:
@@ -110,10 +84,6 @@ class UploadStore:
         pipe.expire(self.key(upload_id), 24 * 3600)
         pipe.zrem(self.owner_index(owner), upload_id)
         pipe.execute()
-
-    def get(self, upload_id: str) -> dict[str, Any] | None:
-        raw = cast(dict[str, str], self.r.hgetall(self.key(upload_id)))
-        return _decode(raw) if raw else None
 
     def touch(self, upload_id: str, owner: str) -> None:
         pipe = self.r.pipeline()

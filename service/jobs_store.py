@@ -21,6 +21,7 @@ import redis
 from redis.backoff import ExponentialBackoff
 from redis.retry import Retry
 
+from service.records import RecordStore, encode, new_id
 from service.stage_table import BY_NAME, DEFAULT_STAGES
 
 
@@ -72,18 +73,6 @@ def api_redis_client(url: str) -> redis.Redis:
     Two retries ride out a dropped connection (a restarted Redis) without a visible error.
     """
     return redis_client(url, 2, socket_timeout=1.5, connect_timeout=0.5, backoff_cap=0.2)
-
-
-def new_id(prefix: str) -> str:
-    return f"{prefix}_{secrets.token_hex(8)}"
-
-
-def _encode(fields: dict[str, Any]) -> dict[Any, Any]:
-    return {k: json.dumps(v) for k, v in fields.items()}
-
-
-def _decode(raw: dict[str, str]) -> dict[str, Any]:
-    return {k: json.loads(v) for k, v in raw.items()}
 
 
 _EXTEND = """
@@ -148,19 +137,11 @@ return 0
 """
 
 
-class JobStore:
+class JobStore(RecordStore):
     """Create, read, update and index job records."""
 
-    def __init__(self, client: redis.Redis) -> None:
-        self.r = client
-
-    @staticmethod
-    def key(job_id: str) -> str:
-        return f"slam:job:{job_id}"
-
-    @staticmethod
-    def owner_index(owner: str) -> str:
-        return f"slam:jobs:owner:{owner}"
+    prefix = "slam:job"
+    kind = "job"
 
     @staticmethod
     def dataset_index(dataset_id: str) -> str:
@@ -212,16 +193,12 @@ class JobStore:
             **extra,
         }
         pipe = self.r.pipeline()
-        pipe.hset(self.key(job_id), mapping=_encode(record))
+        pipe.hset(self.key(job_id), mapping=encode(record))
         pipe.zadd(self.owner_index(owner), {job_id: time.time()})
         pipe.sadd(self.dataset_index(dataset_id), job_id)
         pipe.sadd(ACTIVE_SET, job_id)
         pipe.execute()
         return record
-
-    def get(self, job_id: str) -> dict[str, Any] | None:
-        raw = cast(dict[str, str], self.r.hgetall(self.key(job_id)))
-        return _decode(raw) if raw else None
 
     def update(self, job_id: str, **fields: Any) -> None:
         """Set ``fields`` (and ``updated_at``) on an existing job; a deleted job stays gone."""
@@ -229,7 +206,7 @@ class JobStore:
         key = self.key(job_id)
         # HSET on a missing key would resurrect a deleted job with a few fields only.
         args: list[str] = []
-        for k, v in _encode(fields).items():
+        for k, v in encode(fields).items():
             args += [k, v]
         self.r.eval(_UPDATE_IF_EXISTS, 1, key, *args)
         if fields.get("state") in TERMINAL_STATES:
@@ -248,16 +225,12 @@ class JobStore:
 
     def for_owner(self, owner: str, state: str | None = None) -> list[dict[str, Any]]:
         """The key's jobs, newest first, optionally only those in ``state``."""
-        ids = cast(list[str], self.r.zrevrange(self.owner_index(owner), 0, -1))
-        pipe = self.r.pipeline()
-        for job_id in ids:
-            pipe.hgetall(self.key(job_id))
-        jobs = [_decode(raw) for raw in pipe.execute() if raw]
+        jobs = super().for_owner(owner)
         return [j for j in jobs if state is None or j["state"] == state]
 
     def jobs_of_dataset(self, dataset_id: str) -> list[dict[str, Any]]:
         ids = cast(set[str], self.r.smembers(self.dataset_index(dataset_id)))
-        return [j for j in (self.get(i) for i in sorted(ids)) if j is not None]
+        return self.get_many(sorted(ids))
 
     def delete(self, job: dict[str, Any]) -> None:
         pipe = self.r.pipeline()

@@ -7,19 +7,15 @@ trajectories are artefacts already.
 
 from __future__ import annotations
 
-from typing import Annotated
-
 from fastapi import APIRouter, HTTPException, status
-from fastapi import Path as PathParam
 from fastapi.responses import FileResponse
 
 from service.deps import CurrentOwner, DatasetStoreDep, StorageDep
-from service.models import ID_PATTERN, Message
+from service.models import Message
+from service.routes.records import DatasetId, owned
 from slam_core.io.dataset import GROUND_TRUTH_FILE
 
 router = APIRouter(prefix="/v1/datasets", tags=["datasets"])
-
-DatasetId = Annotated[str, PathParam(pattern=ID_PATTERN, description="A dataset id.")]
 
 
 @router.get(
@@ -35,9 +31,7 @@ DatasetId = Annotated[str, PathParam(pattern=ID_PATTERN, description="A dataset 
 def get_ground_truth(
     dataset_id: DatasetId, owner: CurrentOwner, datasets: DatasetStoreDep, storage: StorageDep
 ) -> FileResponse:
-    record = datasets.get(dataset_id)
-    if record is None or record["owner"] != owner:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no dataset {dataset_id}")
+    owned(datasets, dataset_id, owner)
     path = storage.dataset_data(dataset_id) / GROUND_TRUTH_FILE
     if not path.is_file():
         raise HTTPException(

@@ -9,7 +9,6 @@ from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response, status
-from fastapi import Path as PathParam
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
 
@@ -27,7 +26,6 @@ from service.deps import (
 from service.ingest import Ingester, ingest_upload
 from service.jobs_store import ACTIVE_STATES
 from service.models import (
-    ID_PATTERN,
     DatasetList,
     DatasetPublic,
     Message,
@@ -35,14 +33,13 @@ from service.models import (
     UploadPublic,
     error_responses,
 )
+from service.routes.records import DatasetId, LimitQuery, UploadId, owned
 from service.settings import Settings
 from service.storage import Storage, sha256_file
 from service.upload_lock import upload_lock
 
 router = APIRouter(prefix="/v1/datasets", tags=["datasets"])
 
-DatasetId = Annotated[str, PathParam(pattern=ID_PATTERN, description="A dataset id.")]
-UploadId = Annotated[str, PathParam(pattern=ID_PATTERN, description="An upload id.")]
 NameQuery = Annotated[str, Query(min_length=1, max_length=200, description="A label.")]
 
 _ARCHIVE_BODY: dict[str, Any] = {
@@ -128,13 +125,6 @@ def _public_dataset(record: dict[str, Any]) -> DatasetPublic:
     return DatasetPublic.model_validate(record)
 
 
-def _owned_dataset(datasets: DatasetStore, dataset_id: str, owner: str) -> dict[str, Any]:
-    record = datasets.get(dataset_id)
-    if record is None or record["owner"] != owner:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no dataset {dataset_id}")
-    return record
-
-
 async def _ingest(
     ctx: UploadContext, archive: Path, *, name: str, sha256: str, size: int
 ) -> DatasetPublic:
@@ -212,13 +202,6 @@ def _public_upload(record: dict[str, Any], offset: int, settings: Settings) -> U
     )
 
 
-def _owned_upload(uploads: UploadStore, upload_id: str, owner: str) -> dict[str, Any]:
-    record = uploads.get(upload_id)
-    if record is None or record["owner"] != owner:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no upload {upload_id}")
-    return record
-
-
 def _offset(storage: Storage, upload_id: str) -> int:
     path = storage.upload_path(upload_id)
     return path.stat().st_size if path.exists() else 0
@@ -257,7 +240,7 @@ def create_upload(body: UploadCreate, ctx: UploadContextDep) -> UploadPublic:
     summary="Where a resumable upload stands (its offset)",
 )
 def get_upload(upload_id: UploadId, ctx: UploadContextDep) -> UploadPublic:
-    record = _owned_upload(ctx.uploads, upload_id, ctx.owner)
+    record = owned(ctx.uploads, upload_id, ctx.owner)
     return _public_upload(record, _offset(ctx.storage, upload_id), ctx.settings)
 
 
@@ -275,7 +258,7 @@ async def upload_part(
     offset: Annotated[int, Query(ge=0, description="Must equal the bytes received so far.")],
 ) -> UploadPublic:
     owner, settings, storage, uploads = ctx.owner, ctx.settings, ctx.storage, ctx.uploads
-    record = _owned_upload(uploads, upload_id, owner)
+    record = owned(uploads, upload_id, owner)
     if record.get("dataset_id"):
         raise HTTPException(
             status.HTTP_409_CONFLICT, f"upload already committed as {record['dataset_id']}"
@@ -323,12 +306,12 @@ async def upload_part(
 async def commit_upload(upload_id: UploadId, ctx: UploadContextDep) -> DatasetPublic:
     owner, settings, storage = ctx.owner, ctx.settings, ctx.storage
     uploads, datasets = ctx.uploads, ctx.datasets
-    record = _owned_upload(uploads, upload_id, owner)
+    record = owned(uploads, upload_id, owner)
     # Held through unpacking and validation, so a retried commit waits rather than racing.
     async with upload_lock(uploads, upload_id, settings.upload_lock_ttl_s):
         if record.get("dataset_id"):
             # A retried commit (the answer to the first was lost): same dataset again.
-            return _public_dataset(_owned_dataset(datasets, record["dataset_id"], owner))
+            return _public_dataset(owned(datasets, record["dataset_id"], owner))
         path = storage.upload_path(upload_id)
         received = _offset(storage, upload_id)
         if received != record["size"]:
@@ -371,7 +354,7 @@ async def commit_upload(upload_id: UploadId, ctx: UploadContextDep) -> DatasetPu
 def delete_upload(
     upload_id: UploadId, owner: CurrentOwner, storage: StorageDep, uploads: UploadStoreDep
 ) -> Response:
-    _owned_upload(uploads, upload_id, owner)
+    owned(uploads, upload_id, owner)
     storage.remove(storage.upload_path(upload_id))
     uploads.delete(upload_id, owner)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
@@ -383,7 +366,7 @@ def list_datasets(
     owner: CurrentOwner,
     datasets: DatasetStoreDep,
     skip: Annotated[int, Query(ge=0, description="Leave out the newest `skip`.")] = 0,
-    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    limit: LimitQuery = 100,
 ) -> DatasetList:
     records = datasets.for_owner(owner)
     data = [_public_dataset(r) for r in records[skip : skip + limit]]
@@ -396,7 +379,7 @@ def list_datasets(
 def get_dataset(
     dataset_id: DatasetId, owner: CurrentOwner, datasets: DatasetStoreDep
 ) -> DatasetPublic:
-    return _public_dataset(_owned_dataset(datasets, dataset_id, owner))
+    return _public_dataset(owned(datasets, dataset_id, owner))
 
 
 @router.delete(
@@ -412,7 +395,7 @@ def delete_dataset(
     datasets: DatasetStoreDep,
     jobs: JobStoreDep,
 ) -> Response:
-    record = _owned_dataset(datasets, dataset_id, owner)
+    record = owned(datasets, dataset_id, owner)
     active = [j["id"] for j in jobs.jobs_of_dataset(dataset_id) if j["state"] in ACTIVE_STATES]
     if active:
         raise HTTPException(

@@ -17,22 +17,19 @@ from typing import Annotated, Any
 
 import redis
 from fastapi import APIRouter, Depends
-from fastapi import Path as PathParam
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 from starlette.concurrency import run_in_threadpool
 
 from service.deps import CurrentOwner, JobStoreDep
 from service.jobs_store import TERMINAL_STATES
-from service.models import ID_PATTERN, JobPublic
-from service.routes.jobs import owned
+from service.models import JobPublic
+from service.routes.records import JobId, owned
 
 POLL_INTERVAL_S = 0.5
 STREAM_MAX_S = 60.0
 RETRY_MS = 2000
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
-
-JobId = Annotated[str, PathParam(pattern=ID_PATTERN, description="A job id.")]
 
 
 def owned_job(job_id: JobId, owner: CurrentOwner, jobs: JobStoreDep) -> dict[str, Any]:

@@ -18,9 +18,8 @@ from service.deps import (
     SettingsDep,
     StorageDep,
 )
-from service.jobs_store import ACTIVE_STATES, TERMINAL_STATES, JobState, JobStore, now_iso
+from service.jobs_store import ACTIVE_STATES, TERMINAL_STATES, JobState, now_iso
 from service.models import (
-    ID_PATTERN,
     ArtifactList,
     ArtifactPublic,
     JobCreate,
@@ -32,26 +31,18 @@ from service.models import (
     error_responses,
 )
 from service.params import effective_params, stage_weights
+from service.routes.records import JobId, LimitQuery, owned
 from service.storage import is_safe_name
 from service.zipstream import zip_stream
 from slam_core.config import RunParams
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
-JobId = Annotated[str, PathParam(pattern=ID_PATTERN, description="A job id.")]
 _ERRORS = error_responses(400, 401, 404, 409)
 
 
 def _public(job: dict[str, Any]) -> JobPublic:
     return JobPublic.model_validate(job)
-
-
-def owned(jobs: JobStore, job_id: str, owner: str) -> dict[str, Any]:
-    """The job's record if ``owner`` has it, else 404 (another key's job does not exist)."""
-    job = jobs.get(job_id)
-    if job is None or job.get("owner") != owner:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no job {job_id}")
-    return job
 
 
 @router.post(
@@ -69,9 +60,7 @@ def create_job(
     datasets: DatasetStoreDep,
     queue: QueueDep,
 ) -> JobPublic:
-    dataset = datasets.get(body.dataset_id)
-    if dataset is None or dataset["owner"] != owner:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no dataset {body.dataset_id}")
+    dataset = owned(datasets, body.dataset_id, owner)
     chunk_scans = body.chunk_scans or settings.chunk_scans
     if chunk_scans > settings.max_chunk_scans:
         raise HTTPException(
@@ -106,7 +95,7 @@ def list_jobs(
     jobs: JobStoreDep,
     state: Annotated[JobState | None, Query(description="Only jobs in this state.")] = None,
     skip: Annotated[int, Query(ge=0, description="Leave out the newest `skip` jobs.")] = 0,
-    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    limit: LimitQuery = 100,
 ) -> JobList:
     matching = jobs.for_owner(owner, state.value if state else None)
     data = [_public(j) for j in matching[skip : skip + limit]]
@@ -215,7 +204,7 @@ def get_job_log(
     owner: CurrentOwner,
     jobs: JobStoreDep,
     skip: Annotated[int, Query(ge=0, description="Leave out the first `skip` entries.")] = 0,
-    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    limit: LimitQuery = 100,
 ) -> JobLog:
     owned(jobs, job_id, owner)
     entries = jobs.chunk_log(job_id, skip, skip + limit - 1)
