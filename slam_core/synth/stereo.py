@@ -240,7 +240,6 @@ def _hit_box_inv(
     return np.inf
 
 
-# Over 80 lines on purpose: one compiled loop nest; split, numba would call per ray.
 @nb.njit(cache=True, inline="always", error_model="numpy")
 def trace(
     ox: float,
@@ -375,7 +374,6 @@ def _box_rgb(
     return r * light, g * light, b * light
 
 
-# Over 80 lines on purpose: one compiled loop nest; split, numba would call per pixel.
 @nb.njit(cache=True, parallel=True, error_model="numpy")
 def _render(
     directions: np.ndarray,
