@@ -289,9 +289,10 @@ def _advance_locked(
         fields.update(
             state=JobState.succeeded.value, progress=100.0, eta_s=0.0, finished_at=now_iso()
         )
+        # logged first: a reader who sees the job succeeded finds every step in its log
+        _log_step(ctx, job_id, step, stage, elapsed)
         jobs.update(job_id, **fields)
         storage.remove_checkpoints(job_id)
-        _log_step(ctx, job_id, step, stage, elapsed)
         return "succeeded", []
 
     fraction = 0.0 if next_stage != stage else result.stage_fraction
