@@ -10,43 +10,55 @@ def eta_all_stages(job: dict[str, Any]) -> float | None:
     speed on that stage.
 
     Reads from the record: ``stages``, ``stage_weights`` (expected seconds of each stage,
-    from the dataset's facts), ``stage_progress`` (fraction done of each) and
-    ``stage_seconds`` (seconds spent on each). A stage that has made progress is timed at
-    its own measured rate; one not started yet at the job's rate so far (seconds spent
-    over expected seconds done), so a slow machine or a heavy setting scales it too.
+    from the dataset's facts), ``stage_progress`` (fraction done of each),
+    ``stage_seconds`` (seconds spent on each) and ``stage_pace`` (seconds per whole stage
+    at the pace of its latest step). A stage that has made progress is timed at its latest
+    pace (the first step of a job also opens the dataset and loads the compiled kernels, a
+    cost the later steps do not have), or without one at its mean rate; a stage not
+    started yet at the rate of the latest stage measured, expected seconds scaled by the
+    speed this job shows, so a slow machine or a heavy setting scales it too.
     """
     weights: dict[str, float] = job.get("stage_weights") or {}
     fractions: dict[str, float] = dict(job.get("stage_progress") or {})
     seconds: dict[str, float] = job.get("stage_seconds") or {}
+    pace: dict[str, float] = job.get("stage_pace") or {}
     stages: list[str] = job.get("stages") or list(weights)
     current = job.get("stage")
     if current in stages:  # stages before the current one are over, whatever a late
         for stage in stages[: stages.index(current)]:  # part of one wrote
             fractions[stage] = 1.0
-    expected_done = sum(weights.get(s, 0.0) * fractions.get(s, 0.0) for s in stages)
-    spent = sum(seconds.get(s, 0.0) for s in stages)
-    if expected_done <= 0.0 or spent <= 0.0:
+    rates: dict[str, float] = {}
+    for stage in stages:
+        weight, fraction = weights.get(stage, 0.0), fractions.get(stage, 0.0)
+        if weight > 0.0 and pace.get(stage, 0.0) > 0.0:
+            rates[stage] = pace[stage] / weight
+        elif weight * fraction > 0.0 and seconds.get(stage, 0.0) > 0.0:
+            rates[stage] = seconds[stage] / (weight * fraction)
+    if not rates:
         return None
-    job_rate = spent / expected_done
+    job_rate = rates[[s for s in stages if s in rates][-1]]
     left = 0.0
     for stage in stages:
-        weight, fraction = weights.get(stage, 0.0), min(max(fractions.get(stage, 0.0), 0.0), 1.0)
-        measured = weight * fraction > 0.0 and seconds.get(stage, 0.0) > 0.0
-        rate = seconds[stage] / (weight * fraction) if measured else job_rate
-        left += weight * (1.0 - fraction) * rate
+        fraction = min(max(fractions.get(stage, 0.0), 0.0), 1.0)
+        left += weights.get(stage, 0.0) * (1.0 - fraction) * rates.get(stage, job_rate)
     return round(left, 1)
 
 
 def stage_accounts(
     job: dict[str, Any], stage: str, seconds: float, fraction: float
 ) -> dict[str, dict[str, float]]:
-    """The record's ``stage_progress`` and ``stage_seconds`` after a step of ``stage`` that
-    took ``seconds`` and left the stage ``fraction`` done."""
+    """The record's ``stage_progress``, ``stage_seconds`` and ``stage_pace`` after a step of
+    ``stage`` that took ``seconds`` and left the stage ``fraction`` done."""
     progress = dict(job.get("stage_progress") or {})
     spent = dict(job.get("stage_seconds") or {})
-    progress[stage] = round(min(max(fraction, 0.0), 1.0), 6)
+    pace = dict(job.get("stage_pace") or {})
+    fraction = min(max(fraction, 0.0), 1.0)
+    step = fraction - progress.get(stage, 0.0)
+    if step > 1e-6 and fraction < 1.0:  # a stage's last step also wraps it up (the final
+        pace[stage] = round(seconds / step, 3)  # result, the next stage's plan): not its pace
+    progress[stage] = round(fraction, 6)
     spent[stage] = round(spent.get(stage, 0.0) + seconds, 3)
-    return {"stage_progress": progress, "stage_seconds": spent}
+    return {"stage_progress": progress, "stage_seconds": spent, "stage_pace": pace}
 
 
 def fan_out_accounts(
@@ -61,6 +73,10 @@ def fan_out_accounts(
     """
     progress = dict(job.get("stage_progress") or {})
     spent = dict(job.get("stage_seconds") or {})
-    progress[stage] = round(min(max(fraction, 0.0), 1.0), 6)
+    pace = dict(job.get("stage_pace") or {})
+    fraction = min(max(fraction, 0.0), 1.0)
+    progress[stage] = round(fraction, 6)
     spent[stage] = round(float(job.get("fan_out_base_s") or 0.0) + max(wall, 0.0), 3)
-    return {"stage_progress": progress, "stage_seconds": spent}
+    if fraction > 0.0:  # the parts run at once: their pace is the wall time over the share
+        pace[stage] = round(max(wall, 0.0) / fraction, 3)
+    return {"stage_progress": progress, "stage_seconds": spent, "stage_pace": pace}

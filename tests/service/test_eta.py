@@ -37,9 +37,21 @@ def test_exact_weights_give_the_true_remaining_time(speed: float) -> None:
 
 def test_a_stage_slower_than_expected_counts_at_its_own_rate() -> None:
     weights = {"slam": 10.0, "texture": 60.0, "render": 5.0}
-    # slam as expected; texture half done and twice as slow as its weight says
+    # slam as expected; texture half done and twice as slow as its weight says: the rest
+    # of it, and render after it, at the pace the job shows now
     record = _record(weights, {"slam": 1.0, "texture": 0.5}, {"slam": 10.0, "texture": 60.0})
-    assert eta_all_stages(record) == pytest.approx(60.0 + 5.0 * 70.0 / 40.0, abs=0.1)
+    assert eta_all_stages(record) == pytest.approx(60.0 + 5.0 * 2.0, abs=0.1)
+
+
+def test_the_pace_of_the_latest_step_wins_over_a_slow_first_one() -> None:
+    """The job's first step also opens the dataset and loads the kernels: once later steps
+    run at their pace, the ETA follows that pace, not the mean."""
+    weights = {"slam": 10.0, "texture": 60.0, "render": 5.0}
+    job: dict[str, Any] = {"stages": STAGES, "stage_weights": weights, "stage": "slam"}
+    job.update(stage_accounts(job, "slam", 4.0, 0.25))  # 2.5 s of work and 1.5 s of setup
+    job.update(stage_accounts(job, "slam", 2.5, 0.5))
+    assert job["stage_pace"] == {"slam": 10.0}
+    assert eta_all_stages(job) == pytest.approx(5.0 + 65.0, abs=0.1)
 
 
 def test_no_eta_before_any_progress() -> None:
@@ -51,7 +63,11 @@ def test_stage_accounts_add_up() -> None:
     job: dict[str, Any] = {}
     for seconds, fraction in ((2.0, 0.5), (3.0, 1.0)):
         job.update(stage_accounts(job, "slam", seconds, fraction))
-    assert job == {"stage_progress": {"slam": 1.0}, "stage_seconds": {"slam": 5.0}}
+    assert job == {
+        "stage_progress": {"slam": 1.0},
+        "stage_seconds": {"slam": 5.0},
+        "stage_pace": {"slam": 4.0},  # of the first step: the last one also wraps up
+    }
 
 
 def test_effective_params_and_stage_weights_follow_the_facts() -> None:
