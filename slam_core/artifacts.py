@@ -21,7 +21,7 @@ from slam_core.errors import SlamError
 from slam_core.grid import DenseMap, TiledGrid
 from slam_core.io.kitti import write_kitti
 from slam_core.io.mapserver import write_map_server
-from slam_core.io.ply import write_ply
+from slam_core.io.ply import VERTEX, write_vertices
 from slam_core.io.tum import write_tum
 from slam_core.mapdraw import (
     COLOURS,
@@ -174,10 +174,13 @@ def _texture_colour(xy: np.ndarray, texture: TextureImage | None) -> tuple[np.nd
     return rgb, ok
 
 
-def write_points(path: Path, dense: DenseMap, texture: TextureImage | None) -> Path:
+def write_points(
+    path: Path, dense: DenseMap, texture: TextureImage | None, band_cells: int = 1 << 20
+) -> Path:
     """points.ply: the centre of every occupied cell (label 1; the texture's colour where
     it covers the cell, else light grey) and, with a texture, of every textured road cell
-    (label 2, its colour), at z = 0 in the world frame (m)."""
+    (label 2, its colour), at z = 0 in the world frame (m); the texture is read in bands of
+    about ``band_cells`` cells."""
     rows, cols = np.nonzero(dense.log_odds > 0)
     walls = np.stack(
         [dense.origin[0] + (cols + 0.5) * dense.resolution,
@@ -185,19 +188,31 @@ def write_points(path: Path, dense: DenseMap, texture: TextureImage | None) -> P
     )  # fmt: skip
     wall_rgb, covered = _texture_colour(walls, texture)
     wall_rgb[~covered] = WALL_GREY
-    xy, rgb, label = [walls], [wall_rgb], [np.full(len(walls), LABEL_OCCUPIED, np.uint8)]
+    roads = 0 if texture is None else int(np.count_nonzero(texture[1]))
+    # Records filled in place (z = 0), the road cells by bands of texture rows: a city's
+    # texture has millions of road cells, whose float64 coordinates at once took a GB.
+    vertices = np.zeros(len(walls) + roads, VERTEX)
+    _fill_vertices(vertices[: len(walls)], walls, wall_rgb, LABEL_OCCUPIED)
     if texture is not None:
         tex_rgb, tex_mask, (ox, oy), cell = texture
-        r, c = np.nonzero(tex_mask)
-        xy.append(np.stack([ox + (c + 0.5) * cell, oy + (tex_rgb.shape[0] - r - 0.5) * cell], 1))
-        rgb.append(tex_rgb[r, c])
-        label.append(np.full(len(r), LABEL_ROAD, np.uint8))
-    points = np.concatenate(xy)
-    xyz = np.concatenate([points, np.zeros((len(points), 1))], axis=1)
+        start, band = len(walls), max(1, band_cells // max(tex_mask.shape[1], 1))
+        for r0 in range(0, tex_mask.shape[0], band):
+            r, c = np.nonzero(tex_mask[r0 : r0 + band])
+            r += r0
+            xy = np.stack([ox + (c + 0.5) * cell, oy + (tex_rgb.shape[0] - r - 0.5) * cell], 1)
+            _fill_vertices(vertices[start : start + len(r)], xy, tex_rgb[r, c], LABEL_ROAD)
+            start += len(r)
     comment = (
         "slam-service map points, world frame, metres\nlabel 1 = occupied cell, 2 = road texture"
     )
-    return write_ply(path, xyz, np.concatenate(rgb), np.concatenate(label), comment)
+    return write_vertices(path, vertices, comment)
+
+
+def _fill_vertices(records: np.ndarray, xy: np.ndarray, rgb: np.ndarray, label: int) -> None:
+    """Set (N,) PLY records from (N, 2) world points (m), (N, 3) uint8 colours, a label."""
+    records["x"], records["y"] = xy[:, 0], xy[:, 1]
+    records["red"], records["green"], records["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+    records["label"] = label
 
 
 def write_run_files(

@@ -75,23 +75,32 @@ def paint_texture(
     tex_origin: tuple[float, float],
     tex_cell: float,
     where: np.ndarray | None = None,
+    band_pixels: int = 1 << 20,
 ) -> None:
     """Paint the texture into a map picture, sampled at each pixel's centre.
 
     img: (H, W, 3) RGB with row 0 = lowest y, pixels ``cell`` m from world ``origin``;
     tex_*: ``TextureMap.mean_image`` (north up) and its cell size. Only pixels the texture
-    covers are painted, and of those only ``where`` ((H, W) bool) when given.
+    covers are painted, and of those only ``where`` ((H, W) bool) when given. Rows are
+    painted in bands of about ``band_pixels`` pixels.
     """
-    rows, cols = np.mgrid[0 : img.shape[0], 0 : img.shape[1]]
-    x = origin[0] + (cols + 0.5) * cell
-    y = origin[1] + (rows + 0.5) * cell
+    height, width = img.shape[:2]
+    # A pixel's texture column depends on its column only and its texture row on its row
+    # only; bands of rows keep the (rows, width) index arrays small on a city's map.
+    x = origin[0] + (np.arange(width) + 0.5) * cell
     tc = np.floor((x - tex_origin[0]) / tex_cell).astype(np.int64)
-    tr = tex_rgb.shape[0] - 1 - np.floor((y - tex_origin[1]) / tex_cell).astype(np.int64)
-    ok = (tc >= 0) & (tr >= 0) & (tc < tex_rgb.shape[1]) & (tr < tex_rgb.shape[0])
-    if where is not None:
-        ok &= where
-    ok[ok] = tex_mask[tr[ok], tc[ok]]
-    img[ok] = tex_rgb[tr[ok], tc[ok]]
+    col_ok = (tc >= 0) & (tc < tex_rgb.shape[1])
+    band = max(1, band_pixels // max(width, 1))
+    for r0 in range(0, height, band):
+        r1 = min(height, r0 + band)
+        y = origin[1] + (np.arange(r0, r1) + 0.5) * cell
+        tr = tex_rgb.shape[0] - 1 - np.floor((y - tex_origin[1]) / tex_cell).astype(np.int64)
+        ok = col_ok[None, :] & ((tr >= 0) & (tr < tex_rgb.shape[0]))[:, None]
+        if where is not None:
+            ok &= where[r0:r1]
+        rr, cc = np.nonzero(ok)
+        hit = tex_mask[tr[rr], tc[cc]]
+        img[r0 + rr[hit], cc[hit]] = tex_rgb[tr[rr[hit]], tc[cc[hit]]]
 
 
 def draw_markers(img: np.ndarray, start_px: np.ndarray, end_px: np.ndarray) -> None:

@@ -106,11 +106,11 @@ def texture_products(
     if builder.texture.cells_covered() == 0:
         stats["error"] = "no road points were found in the images"
         return [], stats, None
-    paths = write_texture(out_dir, builder.texture)
     metrics = texture_metrics(builder.texture, dataset.root, trajectory.xy)
     if metrics is not None:
         stats["metrics"] = metrics
-    return paths, stats, (*builder.texture.mean_image(), builder.texture.resolution)
+    image = (*builder.texture.mean_image(), builder.texture.resolution)
+    return write_texture(out_dir, *image), stats, image
 
 
 def write_video_products(frames_dir: Path, out_dir: Path, fps: float) -> list[Path]:
@@ -138,7 +138,9 @@ def finish_run(
     Rerun recording when ``params.rerun``, then trajectories, map files and the summary
     with all their facts (``artifacts.write_run_files``). ``frames_dir`` may lie inside
     ``out_dir`` (``slam run``) or not. Each stage has its own figure in
-    ``timings_s``: ``render`` is the files, not the video or the texture pairs."""
+    ``timings_s``: ``render`` is the files, not the video or the texture pairs. The builder
+    is let go once its texture is written: a caller keeping no reference to it frees the
+    texture's tiles before the map pictures are drawn."""
     began = time.perf_counter()
     trajectory, grid, _ = result
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -155,6 +157,9 @@ def finish_run(
         timing["texture_per_pair"] = tex_stats.pop("seconds_per_pair")
         added += timing["texture"]
         summary["texture"] = tex_stats
+        # The tiles' sums are done with (the mean image is what the map files use): a
+        # caller that does not keep the builder (the render stage) gets their memory back.
+        builder = None
     video_s = 0.0
     if frames_dir is not None:
         started = time.perf_counter()

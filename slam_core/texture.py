@@ -457,18 +457,30 @@ class TextureMap:
         if key not in self.counts:
             self.sums[key] = np.zeros((self.tile * self.tile, 3))
             self.counts[key] = np.zeros(self.tile * self.tile, dtype=np.int64)
+        elif self.counts[key].dtype != np.int64:  # a merged tile takes points again
+            self.sums[key] = self.sums[key].astype(np.float64)
+            self.counts[key] = self.counts[key].astype(np.int64)
         return self.counts[key].reshape(self.tile, self.tile)
 
     def _tile_sums(self, ti: int, tj: int) -> np.ndarray:
         return self.sums[(ti, tj)].reshape(self.tile, self.tile, 3)
 
     def merge(self, other: TextureMap) -> None:
-        """Add another map's sums and counts (same resolution and tiles)."""
+        """Add another map's sums and counts (same resolution and tiles).
+
+        Merged tiles are kept as uint32 sums and int32 counts where every value fits (the
+        sums are integers, so exactly): half the memory of a whole drive's texture, which
+        the render stage merges from its parts.
+        """
         if (other.resolution, other.tile) != (self.resolution, self.tile):
             raise GeometryError("texture maps of different cells cannot be merged")
-        for ti, tj in sorted(other.counts):
-            self._tile_counts(ti, tj)[:] += other.counts[(ti, tj)].reshape(self.tile, self.tile)
-            self._tile_sums(ti, tj)[:] += other.sums[(ti, tj)].reshape(self.tile, self.tile, 3)
+        for key in sorted(other.counts):
+            counts = other.counts[key].astype(np.int64)
+            sums = other.sums[key].astype(np.float64)
+            if key in self.counts:
+                counts += self.counts[key]
+                sums += self.sums[key]
+            self.counts[key], self.sums[key] = _narrowed(counts, sums)
 
     def cells_covered(self) -> int:
         return int(sum(int((c > 0).sum()) for c in self.counts.values()))
@@ -486,25 +498,24 @@ class TextureMap:
         if not self.sums:
             return np.zeros((0, 0, 3), np.uint8), np.zeros((0, 0), bool), (0.0, 0.0)
         i0, j0, i1, j1 = self.extent_cells()
-        # Tile by tile into uint8: a city's texture has tens of millions of cells, whose
-        # float sums at once would take gigabytes.
-        mean = np.zeros((i1 - i0, j1 - j0, 3), np.uint8)
-        covered = np.zeros((i1 - i0, j1 - j0), bool)
+        # Tile by tile into uint8, straight into the image's layout: a city's texture has
+        # tens of millions of cells, whose float sums (or a transposed copy) at once would
+        # take gigabytes.
+        image = np.zeros((j1 - j0, i1 - i0, 3), np.uint8)
+        covered = np.zeros((j1 - j0, i1 - i0), bool)
         t = self.tile
         for (ti, tj), s in self.sums.items():
-            a, b = ti * t - i0, tj * t - j0
+            # Cell (i, j) is image pixel (row j1 - 1 - j, col i - i0): the tile's axes swap
+            # and its j runs up the image.
+            a, b = j1 - (tj + 1) * t, ti * t - i0
             counts = self.counts[(ti, tj)].reshape(t, t)
             seen = counts > 0
             tile = np.zeros((t, t, 3))
             tile[seen] = s.reshape(t, t, 3)[seen] / counts[seen, None]
-            mean[a : a + t, b : b + t] = np.clip(np.rint(tile), 0, 255).astype(np.uint8)
-            covered[a : a + t, b : b + t] = seen
-        # Array index (i = x, j = y) to image (row = -y, col = x).
-        return (
-            np.ascontiguousarray(np.transpose(mean, (1, 0, 2))[::-1]),
-            covered.T[::-1],
-            (i0 * self.resolution, j0 * self.resolution),
-        )
+            mean = np.clip(np.rint(tile), 0, 255).astype(np.uint8)
+            image[a : a + t, b : b + t] = np.transpose(mean, (1, 0, 2))[::-1]
+            covered[a : a + t, b : b + t] = seen.T[::-1]
+        return image, covered, (i0 * self.resolution, j0 * self.resolution)
 
     def state_dict(self) -> dict[str, np.ndarray]:
         """The covered cells only (a part of a drive touches a few percent of its tiles'
@@ -546,6 +557,13 @@ class TextureMap:
             tex.counts[key][cells[span]] = state["texture_counts"][span]
             tex.sums[key][cells[span]] = state["texture_sums"][span]
         return tex
+
+
+def _narrowed(counts: np.ndarray, sums: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A tile's (t * t,) int64 counts and (t * t, 3) float64 sums as int32 and uint32 when
+    every value fits and the sums are whole numbers (no value changes), else unchanged."""
+    fits = counts.max() < 2**31 and sums.max() < 2**32 and bool(np.all(sums == np.rint(sums)))
+    return (counts.astype(np.int32), sums.astype(np.uint32)) if fits else (counts, sums)
 
 
 @dataclass(frozen=True)

@@ -209,19 +209,29 @@ class TextureBuilder:
         self._view = None
 
 
-def write_texture(out_dir: Path, texture: TextureMap) -> list[Path]:
-    """texture.png (north up, uncovered cells transparent), texture.npy and texture.json."""
-    image, mask, origin = texture.mean_image()
+def write_texture(
+    out_dir: Path,
+    image: np.ndarray,
+    mask: np.ndarray,
+    origin: tuple[float, float],
+    resolution: float,
+) -> list[Path]:
+    """texture.png (north up, uncovered cells transparent), texture.npy and texture.json
+    from :meth:`TextureMap.mean_image`'s (H, W, 3) uint8 RGB, (H, W) mask and origin (m)."""
     if image.size == 0:
         raise SlamError("the texture map is empty: no road points were found")
     npy = out_dir / "texture.npy"
     np.save(npy, image)
-    rgba = np.dstack([image[:, :, ::-1], np.where(mask, 255, 0).astype(np.uint8)])
+    # BGRA filled in place: a stack of the channels would copy the picture twice more.
+    rgba = np.empty((*mask.shape, 4), np.uint8)
+    rgba[:, :, :3] = image[:, :, ::-1]
+    rgba[:, :, 3] = mask
+    rgba[:, :, 3] *= 255
     png = out_dir / "texture.png"
     cv2.imwrite(str(png), rgba)
     meta = {
         "origin": list(origin),
-        "resolution": texture.resolution,
+        "resolution": resolution,
         "shape": list(image.shape),
         "indexing": "image[row, col], row 0 = north (largest y); cell lower-left corner = "
         "(origin_x + col * res, origin_y + (rows - 1 - row) * res)",
@@ -243,46 +253,73 @@ def texture_metrics(
     if not (dataset_root / TRUTH_TEXTURE_META).is_file():
         return None
     _, truth = read_truth_texture(dataset_root)
-    res = truth.resolution_m
-    rows, cols = np.nonzero(truth.road)
-    height = truth.road.shape[0]
-    # Row 0 is north: cell (r, c) is world cell (i0 + c, j0 + H - 1 - r).
-    centres = np.column_stack(
-        [(truth.i0 + cols + 0.5) * res, (truth.j0 + height - 1 - rows + 0.5) * res]
-    )
-    near = _within(centres, path_xy, radius_m)
-    centres, rows, cols = centres[near], rows[near], cols[near]
-    sampled, covered = _sample_texture(texture, centres)
-    result: dict[str, Any] = {
-        "road_cells_near_path": int(centres.shape[0]),
-        "coverage": float(covered.mean()) if covered.size else 0.0,
-        "radius_m": radius_m,
-        "truth_resolution_m": res,
-    }
-    if covered.any():
-        diff = np.abs(sampled[covered] - truth.rgb[rows[covered], cols[covered]].astype(float))
+    res, height = truth.resolution_m, truth.road.shape[0]
+    road_rows = np.flatnonzero(truth.road.any(axis=1))
+    road_cols = np.flatnonzero(truth.road.any(axis=0))
+    result: dict[str, Any] = {"road_cells_near_path": 0, "coverage": 0.0, "radius_m": radius_m,
+                              "truth_resolution_m": res}  # fmt: skip
+    if road_rows.size == 0:
+        return result
+
+    # Row 0 is north: cell (r, c) is world cell (i0 + c, j0 + H - 1 - r). The road cells'
+    # centres span [lo, hi]; they are taken by bands of rows (a city's truth has tens of
+    # millions of cells, whose coordinates and samples at once took a GB), in row order.
+    def centres_of(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        return np.column_stack(
+            [(truth.i0 + cols + 0.5) * res, (truth.j0 + height - 1 - rows + 0.5) * res]
+        )
+
+    box = centres_of(road_rows[[-1, 0]], road_cols[[0, -1]])
+    near_path = _PathDistance(box[0], box[1], path_xy, radius_m)
+    near_count, covered_count, diffs = 0, 0, [np.zeros((0, 3))]
+    band = max(1, (1 << 20) // max(truth.road.shape[1], 1))
+    for r0 in range(int(road_rows[0]), int(road_rows[-1]) + 1, band):
+        rows, cols = np.nonzero(truth.road[r0 : r0 + band])
+        rows += r0
+        centres = centres_of(rows, cols)
+        near = near_path.within(centres)
+        centres, rows, cols = centres[near], rows[near], cols[near]
+        sampled, covered = _sample_texture(texture, centres)
+        near_count += centres.shape[0]
+        covered_count += int(covered.sum())
+        truth_rgb = truth.rgb[rows[covered], cols[covered]].astype(float)
+        diffs.append(np.abs(sampled[covered] - truth_rgb))
+    result["road_cells_near_path"] = near_count
+    result["coverage"] = covered_count / near_count if near_count else 0.0
+    if covered_count:
+        diff = np.concatenate(diffs)
         result["colour_mae"] = float(diff.mean())
         result["colour_mae_per_channel"] = [float(v) for v in diff.mean(axis=0)]
     return result
 
 
-def _within(
-    points: np.ndarray, path_xy: np.ndarray, radius: float, cell: float = 0.5
-) -> np.ndarray:
-    """Mask of (N, 2) points within ``radius`` m of the (M, 2) path, to about ``cell`` m.
+class _PathDistance:
+    """Whether points lie within ``radius`` m of the (M, 2) path, to about ``cell`` m, for
+    points inside the box [lo, hi] (m).
 
-    The path is drawn into a raster of ``cell``-metre cells and a Euclidean distance
-    transform gives every cell its distance to the path.
+    The path is drawn into a raster of ``cell``-metre cells over the box and the path (plus
+    the radius) and a Euclidean distance transform gives every cell its distance to it.
     """
-    lo = np.minimum(points.min(axis=0), path_xy.min(axis=0)) - radius - cell
-    hi = np.maximum(points.max(axis=0), path_xy.max(axis=0)) + radius + cell
-    shape = (int(np.ceil((hi[1] - lo[1]) / cell)) + 1, int(np.ceil((hi[0] - lo[0]) / cell)) + 1)
-    free = np.full(shape, 255, np.uint8)
-    px = np.round((path_xy - lo) / cell).astype(np.int32)
-    cv2.polylines(free, [px.reshape(-1, 1, 2)], False, 0, 1)
-    dist = cv2.distanceTransform(free, cv2.DIST_L2, cv2.DIST_MASK_PRECISE) * cell
-    cols, rows = np.round((points - lo) / cell).astype(np.int64).T
-    return dist[rows, cols] <= radius
+
+    def __init__(
+        self, lo: np.ndarray, hi: np.ndarray, path_xy: np.ndarray, radius: float, cell: float = 0.5
+    ) -> None:
+        self.lo = np.minimum(lo, path_xy.min(axis=0)) - radius - cell
+        top = np.maximum(hi, path_xy.max(axis=0)) + radius + cell
+        shape = (
+            int(np.ceil((top[1] - self.lo[1]) / cell)) + 1,
+            int(np.ceil((top[0] - self.lo[0]) / cell)) + 1,
+        )
+        free = np.full(shape, 255, np.uint8)
+        px = np.round((path_xy - self.lo) / cell).astype(np.int32)
+        cv2.polylines(free, [px.reshape(-1, 1, 2)], False, 0, 1)
+        self.distance = cv2.distanceTransform(free, cv2.DIST_L2, cv2.DIST_MASK_PRECISE) * cell
+        self.radius, self.cell = radius, cell
+
+    def within(self, points: np.ndarray) -> np.ndarray:
+        """(N,) bool for (N, 2) points (m) in the box."""
+        cols, rows = np.round((points - self.lo) / self.cell).astype(np.int64).T
+        return self.distance[rows, cols] <= self.radius
 
 
 def _sample_texture(texture: TextureMap, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

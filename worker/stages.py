@@ -310,10 +310,10 @@ def _merged_texture(ctx: WorkerContext, job: dict[str, Any]) -> TextureBuilder |
 
 def render(ctx: WorkerContext, job: dict[str, Any]) -> StepResult:
     """Write the artefacts from the stored final result and the merged texture parts; the
-    frames become frames.zip."""
+    frames become frames.zip. The merged texture goes to ``finish_run`` with no other
+    reference, so its tiles are freed once the texture files are written."""
     result = _load_final(ctx, job)
     dataset, params, inputs = _job_inputs(ctx, job)
-    builder = _merged_texture(ctx, job)
     frames = ctx.storage.frames_dir(job["id"])
     staging = ctx.storage.temp_path(f"artifacts-{job['id']}")
     staging.mkdir(parents=True)
@@ -326,7 +326,7 @@ def render(ctx: WorkerContext, job: dict[str, Any]) -> StepResult:
             {k: float(v) for k, v in (job.get("timings_s") or {}).items()},
             inputs.odometry,
             frames if frames.is_dir() else None,
-            builder,
+            _merged_texture(ctx, job),
         )
         if frames.is_dir():
             _zip_folder(frames, staging / "frames.zip")

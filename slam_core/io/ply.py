@@ -16,16 +16,9 @@ VERTEX = np.dtype(
 )  # fmt: skip
 
 
-def write_ply(
-    path: Path, xyz: np.ndarray, rgb: np.ndarray, label: np.ndarray, comment: str = ""
-) -> Path:
-    """(N, 3) points (m), (N, 3) uint8 colours and (N,) uint8 labels as ``path``."""
-    vertices = np.empty(len(xyz), VERTEX)
-    for i, axis in enumerate("xyz"):
-        vertices[axis] = xyz[:, i]
-    for i, channel in enumerate(("red", "green", "blue")):
-        vertices[channel] = rgb[:, i]
-    vertices["label"] = label
+def write_vertices(path: Path, vertices: np.ndarray, comment: str = "") -> Path:
+    """(N,) ``VERTEX`` records as ``path`` (filled in place by the caller: a large cloud
+    needs no (N, 3) float64 copies)."""
     header = ["ply", "format binary_little_endian 1.0"]
     header += [f"comment {line}" for line in comment.splitlines() if line]
     header += [f"element vertex {len(vertices)}"]
@@ -35,5 +28,5 @@ def write_ply(
     header += ["end_header"]
     with path.open("wb") as fh:
         fh.write(("\n".join(header) + "\n").encode("ascii"))
-        fh.write(vertices.tobytes())
+        vertices.tofile(fh)
     return path
