@@ -419,7 +419,8 @@ class TextureMap:
     """Running mean of colour per cell, stored in square tiles created as points arrive.
 
     Cells are ``resolution`` metres; cell (i, j) covers x in [i r, (i + 1) r) and y in
-    [j r, (j + 1) r). Each tile keeps per-cell colour sums (RGB, float64) and counts.
+    [j r, (j + 1) r). Each tile keeps per-cell colour sums (RGB, float64) and counts
+    (int64); a merged tile keeps them as uint32 and int32 where exact (:meth:`merge`).
     """
 
     def __init__(self, resolution: float, tile_cells: int = 256) -> None:
@@ -562,7 +563,12 @@ class TextureMap:
 def _narrowed(counts: np.ndarray, sums: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """A tile's (t * t,) int64 counts and (t * t, 3) float64 sums as int32 and uint32 when
     every value fits and the sums are whole numbers (no value changes), else unchanged."""
-    fits = counts.max() < 2**31 and sums.max() < 2**32 and bool(np.all(sums == np.rint(sums)))
+    fits = (
+        counts.max() < 2**31
+        and sums.min() >= 0
+        and sums.max() < 2**32
+        and bool(np.all(sums == np.rint(sums)))
+    )
     return (counts.astype(np.int32), sums.astype(np.uint32)) if fits else (counts, sums)
 
 

@@ -45,13 +45,18 @@ def test_merged_tiles_are_narrow_and_exact() -> None:
     assert all(np.array_equal(a[k], b[k]) for k in a)
 
 
-def test_fractional_sums_stay_float() -> None:
+def test_sums_that_do_not_fit_stay_float() -> None:
     tex = TextureMap(0.1, tile_cells=16)
     tex.add(np.array([[0.05, 0.05]]), np.array([[0.5, 1.0, 2.0]]))
-    merged = TextureMap(0.1, tile_cells=16)
-    merged.merge(tex)
-    assert next(iter(merged.sums.values())).dtype == np.float64
-    assert np.array_equal(merged.state_dict()["texture_sums"], tex.state_dict()["texture_sums"])
+    negative = TextureMap(0.1, tile_cells=16)
+    negative.add(np.array([[0.05, 0.05]]), np.array([[-1.0, 1.0, 2.0]]))
+    for part in (tex, negative):
+        merged = TextureMap(0.1, tile_cells=16)
+        merged.merge(part)
+        assert next(iter(merged.sums.values())).dtype == np.float64
+        assert np.array_equal(
+            merged.state_dict()["texture_sums"], part.state_dict()["texture_sums"]
+        )
 
 
 def _texture_image(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, tuple[float, float]]:
