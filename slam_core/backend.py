@@ -14,13 +14,11 @@ corrected poses at the engine's own update spacing.
 from __future__ import annotations
 
 import time
-from typing import Any
 
 import numpy as np
 
 from slam_core.config import RunParams
 from slam_core.engine import SlamEngine
-from slam_core.grid import TiledGrid
 from slam_core.posegraph_loops import (
     BackendParams,
     carry,
@@ -29,6 +27,7 @@ from slam_core.posegraph_loops import (
     thinned_keyframes,
 )
 from slam_core.posegraph_match import KeyframeScans, MapModel, build_grid, scan_points
+from slam_core.result import RunResult
 from slam_core.trajectory import Trajectory
 
 
@@ -43,15 +42,13 @@ def backend_params(params: RunParams) -> BackendParams:
     return BackendParams.for_resolution(params.resolution, **overrides)
 
 
-def final_result(
-    engine: SlamEngine, params: RunParams
-) -> tuple[Trajectory, TiledGrid, dict[str, Any]]:
-    """(trajectory, grid, stats) of a finished engine; with ``params.loop_closure`` the
+def final_result(engine: SlamEngine, params: RunParams) -> RunResult:
+    """The trajectory, grid and stats of a finished engine; with ``params.loop_closure`` the
     trajectory is the back end's and the grid is rebuilt from it (``stats['loop_closure']``
     says what the back end did, and whether it thinned the keyframes)."""
     trajectory, grid, stats = engine.result()
     if not params.loop_closure or len(trajectory) < 2:
-        return trajectory, grid, stats
+        return RunResult(trajectory, grid, stats)
     began = time.perf_counter()
     bp = backend_params(params)
     poses = trajectory.poses
@@ -97,4 +94,4 @@ def final_result(
             "seconds_graph": round(solved - began, 3),
         },
     }
-    return Trajectory(trajectory.t_ns.copy(), corrected), grid, stats
+    return RunResult(Trajectory(trajectory.t_ns.copy(), corrected), grid, stats)

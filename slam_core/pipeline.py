@@ -22,7 +22,8 @@ from slam_core.io.dataset import Dataset, open_dataset
 from slam_core.motion import odometry_of
 from slam_core.products import finish_run, new_texture_builder, run_with_frames
 from slam_core.profiles import resolve as resolve_profile
-from slam_core.summary import EngineResult, summarise
+from slam_core.result import RunResult
+from slam_core.summary import summarise
 from slam_core.trajectory import Trajectory
 
 
@@ -46,7 +47,7 @@ def prepare_inputs(
 
 
 def write_artifacts(
-    result: EngineResult,
+    result: RunResult,
     dataset: Dataset,
     params: RunParams,
     out_dir: str | Path,
@@ -94,8 +95,8 @@ def run_slam(
     t3 = time.perf_counter()
     result = final_result(engine, params)
     timings["backend"] = time.perf_counter() - t3
-    result[2]["profile"] = choice.to_json()
-    builder = new_texture_builder(dataset, result[0], params.texture)
+    result.stats["profile"] = choice.to_json()
+    builder = new_texture_builder(dataset, result.trajectory, params.texture)
     if builder is not None:
         with tqdm(total=builder.total, unit="pair", disable=not progress, desc="texture") as bar:
             builder.run(progress=bar.update)

@@ -18,6 +18,7 @@ from slam_core.engine import SlamEngine
 from slam_core.frames import frame_caption, render_frame, write_png, write_preview, write_video
 from slam_core.io.dataset import Dataset
 from slam_core.rerun_log import write_recording
+from slam_core.result import RunResult
 from slam_core.summary import summarise
 from slam_core.texture import TextureParams
 from slam_core.texture_stage import (
@@ -126,7 +127,7 @@ def write_video_products(frames_dir: Path, out_dir: Path, fps: float) -> list[Pa
 
 def finish_run(
     out_dir: Path,
-    result: tuple[Trajectory, Any, dict[str, Any]],
+    result: RunResult,
     dataset: Dataset,
     params: Any,
     timings: dict[str, float],

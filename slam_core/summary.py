@@ -7,14 +7,12 @@ import sys
 from typing import Any
 
 from slam_core.config import RunParams
-from slam_core.grid import TiledGrid
 from slam_core.io.dataset import Dataset, dataset_facts
 from slam_core.metrics import relative_pose_error_if_long, trajectory_error
+from slam_core.result import RunResult
 from slam_core.trajectory import Trajectory
 
 RPE_DELTA_M = 100.0  # m, KITTI's shortest segment
-
-EngineResult = tuple[Trajectory, TiledGrid, dict[str, Any]]
 
 
 def peak_memory_mb() -> float:
@@ -24,7 +22,7 @@ def peak_memory_mb() -> float:
 
 
 def summarise(
-    result: EngineResult,
+    result: RunResult,
     dataset: Dataset,
     params: RunParams,
     timings: dict[str, float],

@@ -41,12 +41,11 @@ from slam_core.io.dataset import Dataset, open_dataset
 from slam_core.pipeline import prepare_inputs
 from slam_core.products import finish_run, new_texture_builder, run_with_frames
 from slam_core.profiles import resolve as resolve_profile
+from slam_core.result import RunResult
 from slam_core.texture import RoadView
 from slam_core.texture_stage import TextureBuilder
 from slam_core.trajectory import Trajectory
 from worker.context import StepResult, WorkerContext, chunks_for
-
-FinalResult = tuple[Trajectory, TiledGrid, dict[str, Any]]
 
 # Reading a real drive takes seconds; a worker keeps the last few it used.
 _INPUTS: OrderedDict[str, tuple[Dataset, SlamInputs]] = OrderedDict()
@@ -127,7 +126,7 @@ def slam_chunk(ctx: WorkerContext, job: dict[str, Any]) -> StepResult:
     if engine.done and not _final_path(ctx, job).is_file():
         began = time.perf_counter()
         result = final_result(engine, params)
-        result[2]["profile"] = _profile_report(job, engine.inputs)
+        result.stats["profile"] = _profile_report(job, engine.inputs)
         _save_final(ctx, job, result)
         timings["backend"] = time.perf_counter() - began
     return StepResult(
@@ -147,7 +146,7 @@ def _final_path(ctx: WorkerContext, job: dict[str, Any]) -> Path:
     return ctx.storage.checkpoint_dir(job["id"]) / "final.npz"
 
 
-def _save_final(ctx: WorkerContext, job: dict[str, Any], result: FinalResult) -> None:
+def _save_final(ctx: WorkerContext, job: dict[str, Any], result: RunResult) -> None:
     """The final (trajectory, grid, stats) in the job's storage, written then renamed."""
     trajectory, grid, stats = result
     arrays = {
@@ -160,11 +159,13 @@ def _save_final(ctx: WorkerContext, job: dict[str, Any], result: FinalResult) ->
         np.savez(fh, **arrays)  # type: ignore[arg-type]  # numpy stub: kwds
 
 
-def _load_final(ctx: WorkerContext, job: dict[str, Any]) -> FinalResult:
+def _load_final(ctx: WorkerContext, job: dict[str, Any]) -> RunResult:
     with np.load(_final_path(ctx, job)) as state:
         arrays = dict(state)
     trajectory = Trajectory(arrays["trajectory_t_ns"], arrays["trajectory_poses"])
-    return trajectory, TiledGrid.from_state_dict(arrays), json.loads(str(arrays["stats"]))
+    return RunResult(
+        trajectory, TiledGrid.from_state_dict(arrays), json.loads(str(arrays["stats"]))
+    )
 
 
 def _zip_folder(folder: Path, target: Path) -> Path:
