@@ -19,12 +19,12 @@ from slam_core.profiles import apply_profile
 # correlation search and the map update): a 20 Hz drive at 10 m/s updates on most scans,
 # a 100 Hz one on few. Render grows with the texture (its files, the overlay, the points)
 # and the frames (the video).
-SECONDS_PER_SCAN_PER_100_PARTICLES = 1.56e-4
-SECONDS_PER_UPDATE_PER_100_PARTICLES = 1.51e-3
-SECONDS_PER_PAIR = 0.115
+SECONDS_PER_SCAN_PER_100_PARTICLES = 1.9e-4
+SECONDS_PER_UPDATE_PER_100_PARTICLES = 5.2e-4
+SECONDS_PER_PAIR = 0.062
 SECONDS_RENDER_BASE = 0.3
 SECONDS_RENDER_PER_FRAME = 0.01
-SECONDS_RENDER_PER_PAIR = 0.035
+SECONDS_RENDER_PER_PAIR = 0.02
 
 
 def effective_params(params: RunParams, facts: dict[str, Any]) -> dict[str, Any]:
