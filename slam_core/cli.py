@@ -25,7 +25,9 @@ HELP_GROUPS: dict[str, tuple[str, ...]] = {
         "scan_stride", "max_scans", "min_range", "max_range", "z_min", "z_max", "min_points",
         "max_speed", "max_yaw_rate",
     ),
-    "map": ("resolution", "tile_size", "log_odds_hit", "log_odds_free", "log_odds_clamp"),
+    "map": (
+        "resolution", "tile_size", "log_odds_hit", "log_odds_free", "log_odds_clamp", "free_stop",
+    ),
     "texture": ("texture",),
     "output": ("frame_every", "frame_max_side", "video", "video_fps", "rerun"),
 }  # fmt: skip

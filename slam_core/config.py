@@ -66,6 +66,14 @@ class RunParams(BaseModel):
     log_odds_hit: float = Field(LOG4, gt=0.0, description="Added to the cell a beam ends in.")
     log_odds_free: float = Field(LOG4, gt=0.0, description="Subtracted from cells a beam crosses.")
     log_odds_clamp: float = Field(100.0, gt=0.0, description="Log-odds are clamped to +-this.")
+    free_stop: float = Field(
+        0.0,
+        ge=0.0,
+        le=10.0,
+        description="Incidence-aware misses (m, 0: off): a beam clears cells only until it "
+        "comes within this distance of the surface it ends on (the surface direction from "
+        "the neighbouring returns), so beams grazing a wall do not erase it.",
+    )
 
     # --- observation model: map correlation -------------------------------------------
     offsets_k: int = Field(

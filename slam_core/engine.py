@@ -420,6 +420,7 @@ class SlamEngine:
             p.log_odds_hit,
             p.log_odds_free,
             p.log_odds_clamp,
+            p.free_stop,
         )
         self.counters["map_updates"] += 1
 

@@ -293,6 +293,7 @@ def update_map(
     log_odds_hit: float,
     log_odds_free: float,
     clamp: float,
+    free_stop: float = 0.0,
 ) -> int:
     """Trace every beam into the map: free along the Bresenham line, hit at its end.
 
@@ -304,6 +305,13 @@ def update_map(
     (1,) int64 counter of used tiles, updated in place). Returns the number of cells that
     could not be written (outside the table or the pool: the caller reserves room first,
     so this is 0 unless it did not).
+
+    free_stop (m, 0: off): incidence-aware misses. A beam that grazes a surface crosses the
+    surface's own cells for a long way before its end, so each far hit would erase the
+    wall just before it. The surface direction at a point is the line through its
+    neighbouring end points (``_surface_sine``); the free trace stops ``free_stop /
+    sin(incidence)`` metres short of the end (at most the whole beam), i.e. once the ray
+    is within ``free_stop`` of the surface.
     """
     c = np.cos(pose[2])
     s = np.sin(pose[2])
@@ -329,10 +337,17 @@ def update_map(
         err = dx + dy
         x = x0
         y = y0
+        n_steps = max(dx, -dy)
+        # Steps of the trace that are cleared: all but the end, or fewer near a surface.
+        free_steps = n_steps
+        if free_stop > 0.0 and n_steps > 0:
+            length = np.hypot(wx - ox, wy - oy)
+            stop = free_stop / _surface_sine(points, p, sensor_xy, length)
+            free_steps = n_steps - int(np.ceil(min(stop, length) / length * n_steps))
         cur_tx = -(1 << 62)  # tile of the previous cell: look the table up only on change
         cur_ty = -(1 << 62)
         t = -1
-        for _ in range(max(dx, -dy) + 1):
+        for step in range(n_steps + 1):
             tx = x >> shift
             ty = y >> shift
             if tx != cur_tx or ty != cur_ty:
@@ -353,7 +368,7 @@ def update_map(
                 dropped += 1
             elif last:
                 pool[t, y & mask, x & mask] = min(pool[t, y & mask, x & mask] + log_odds_hit, clamp)
-            else:
+            elif step < free_steps:
                 pool[t, y & mask, x & mask] = max(
                     pool[t, y & mask, x & mask] - log_odds_free, -clamp
                 )
@@ -367,6 +382,39 @@ def update_map(
                 err += dx
                 y += sy
     return dropped
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _surface_sine(points: np.ndarray, p: int, sensor_xy: np.ndarray, length: float) -> float:
+    """Sine of the angle between beam ``p`` and the surface it ends on (vehicle frame).
+
+    The surface direction is the chord between the neighbouring end points (in beam
+    order) that lie within ``max(1 m, 0.2 x range)`` of point ``p``: a wall seen at a
+    grazing angle spaces its points far apart. Without a near neighbour, 1 (head-on).
+    """
+    reach2 = max(1.0, 0.2 * length) ** 2
+    ax = points[p, 0]
+    ay = points[p, 1]
+    bx = ax
+    by = ay
+    if p > 0 and (points[p - 1, 0] - ax) ** 2 + (points[p - 1, 1] - ay) ** 2 <= reach2:
+        ax = points[p - 1, 0]
+        ay = points[p - 1, 1]
+    n = points.shape[0]
+    if p + 1 < n and (points[p + 1, 0] - bx) ** 2 + (points[p + 1, 1] - by) ** 2 <= reach2:
+        bx = points[p + 1, 0]
+        by = points[p + 1, 1]
+    tx = bx - ax
+    ty = by - ay
+    tn = np.hypot(tx, ty)
+    if tn == 0.0:
+        return 1.0
+    ux = points[p, 0] - sensor_xy[0]
+    uy = points[p, 1] - sensor_xy[1]
+    un = np.hypot(ux, uy)
+    if un == 0.0:
+        return 1.0
+    return max(abs(ux * ty - uy * tx) / (un * tn), 1e-3)
 
 
 @njit(cache=True, nogil=True)

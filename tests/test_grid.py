@@ -12,7 +12,13 @@ from slam_core.grid import TiledGrid
 LOG4 = float(np.log(4.0))
 
 
-def _trace(grid: TiledGrid, pose: np.ndarray, points: np.ndarray, clamp: float = 100.0) -> int:
+def _trace(
+    grid: TiledGrid,
+    pose: np.ndarray,
+    points: np.ndarray,
+    clamp: float = 100.0,
+    free_stop: float = 0.0,
+) -> int:
     reach = float(np.abs(points).max()) + 2.0
     grid.reserve(pose[0] - reach, pose[1] - reach, pose[0] + reach, pose[1] + reach)
     return kernels.update_map(
@@ -29,6 +35,7 @@ def _trace(grid: TiledGrid, pose: np.ndarray, points: np.ndarray, clamp: float =
         LOG4,
         LOG4,
         clamp,
+        free_stop,
     )
 
 
@@ -236,3 +243,22 @@ def test_correlation_per_particle_yaw_penalty() -> None:
     pen[:, [0, 2]] = 1e6
     _, off = run(pen)
     assert np.all(off[:, 2] == 1)
+
+
+def test_grazing_beams_do_not_erase_the_wall_with_free_stop() -> None:
+    # Returns every 0.5 m along a wall at y = 5.1 m, seen from the origin: the far beams
+    # run inside the wall's row of cells for metres before they end.
+    wall = np.stack([np.arange(5.0, 40.0, 0.5), np.full(70, 5.1)], axis=1)
+    pose = np.zeros(3)
+    hits = TiledGrid(0.2, 16).world_to_cell(wall)
+    plain = TiledGrid(0.2, 16)
+    _trace(plain, pose, wall)
+    assert (plain.values_at_cells(hits) < 0.5 * LOG4).sum() > 20  # most of the wall erased
+    aware = TiledGrid(0.2, 16)
+    _trace(aware, pose, wall, free_stop=0.4)
+    assert np.all(aware.values_at_cells(hits) > 0.5 * LOG4)
+    # Head on, the trace still clears the beam up to free_stop short of its end.
+    ahead = TiledGrid(0.2, 16)
+    _trace(ahead, pose, np.array([[10.1, 0.1]]), free_stop=0.4)
+    values = ahead.values_at_cells(kernels.bresenham(0, 0, 50, 0))
+    assert np.allclose(values[:-3], -LOG4) and np.all(values[-3:-1] == 0) and values[-1] > 0
