@@ -148,6 +148,12 @@ class RunParams(BaseModel):
     noise_xy_frac: float = Field(
         0.1, ge=0.0, description="xy noise std per metre of motion (paper: v/10)."
     )
+    noise_xy_per_sqrt_m: float = Field(
+        0.0,
+        ge=0.0,
+        description="xy noise std (m) per square root of the metres of a step: a random "
+        "walk whose spread per metre is the same at any scan rate.",
+    )
     noise_yaw_frac: float = Field(
         0.1, ge=0.0, description="Yaw noise std per radian of turn (paper: omega/10)."
     )

@@ -243,6 +243,7 @@ class SlamEngine:
                 p.noise_yaw_per_m,
                 p.noise_xy_floor,
                 p.noise_yaw_floor,
+                p.noise_xy_per_sqrt_m,
             )
             self.particles = predict(self.particles, inc, sigma, self.rng)
         t1 = time.perf_counter()

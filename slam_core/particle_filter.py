@@ -52,15 +52,18 @@ def motion_noise_sigma(
     yaw_per_m: float = 0.0,
     xy_floor: float = 0.0,
     yaw_floor: float = 0.0,
+    xy_sqrt: float = 0.0,
 ) -> np.ndarray:
     """(3,) noise std [x, y, yaw] (m, m, rad) of one step, in proportion to the motion.
 
     increment: (3,) [dx, dy, dyaw] body-frame odometry step (m, rad). The paper's model is
     ``xy_frac = yaw_frac = 0.1`` (std one tenth of the motion), so a car standing still
-    gets no noise and does not drift.
+    gets no noise and does not drift. ``xy_sqrt * sqrt(dist)`` adds a random walk whose
+    spread per metre driven does not depend on how often the steps come (the ``xy_frac``
+    term spreads sqrt(n) times less over a distance cut in n scans).
     """
     dist = float(np.hypot(increment[0], increment[1]))
-    s_xy = xy_frac * dist + xy_floor
+    s_xy = xy_frac * dist + xy_sqrt * np.sqrt(dist) + xy_floor
     s_yaw = yaw_frac * abs(float(increment[2])) + yaw_per_m * dist + yaw_floor
     return np.array([s_xy, s_xy, s_yaw])
 

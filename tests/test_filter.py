@@ -39,6 +39,18 @@ def test_noise_in_proportion_to_motion_and_none_standing_still() -> None:
     assert np.array_equal(still, particles)
 
 
+def test_square_root_noise_spreads_the_same_per_metre_at_any_scan_rate() -> None:
+    # 1 m in one step or in ten: the summed variance of the sqrt term is the same, while
+    # the proportional term's shrinks ten-fold.
+    one = motion_noise_sigma(np.array([1.0, 0.0, 0.0]), 0.0, 0.0, xy_sqrt=0.02)[0] ** 2
+    ten = 10 * motion_noise_sigma(np.array([0.1, 0.0, 0.0]), 0.0, 0.0, xy_sqrt=0.02)[0] ** 2
+    assert one == pytest.approx(ten) == pytest.approx(0.02**2)
+    frac_one = motion_noise_sigma(np.array([1.0, 0.0, 0.0]), 0.1, 0.0)[0] ** 2
+    frac_ten = 10 * motion_noise_sigma(np.array([0.1, 0.0, 0.0]), 0.1, 0.0)[0] ** 2
+    assert frac_ten == pytest.approx(frac_one / 10)
+    assert motion_noise_sigma(np.zeros(3), 0.0, 0.0, xy_sqrt=0.02)[0] == 0.0
+
+
 def test_predict_noise_statistics_and_reproducibility() -> None:
     n = 20000
     particles = np.zeros((n, 3))
