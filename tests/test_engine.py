@@ -160,6 +160,7 @@ def test_slam_beats_dead_reckoning(world: tuple[SlamInputs, Trajectory]) -> None
         {},
         {"heading_sigma_deg": 0.2, "heading_distance": 20.0},
         {"correlation": "field", "field_sigma": 0.3},
+        {"free_stop": 0.4, "noise_xy_frac": 0.0, "noise_xy_per_sqrt_m": 0.02},
     ],
 )
 def test_chunked_run_with_restore_is_bit_identical(
