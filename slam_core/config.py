@@ -67,6 +67,14 @@ class RunParams(BaseModel):
     log_odds_hit: float = Field(LOG4, gt=0.0, description="Added to the cell a beam ends in.")
     log_odds_free: float = Field(LOG4, gt=0.0, description="Subtracted from cells a beam crosses.")
     log_odds_clamp: float = Field(100.0, gt=0.0, description="Log-odds are clamped to +-this.")
+    free_stop: float = Field(
+        0.0,
+        ge=0.0,
+        le=10.0,
+        description="Incidence-aware misses (m, 0: off): a beam clears cells only until it "
+        "comes within this distance of the surface it ends on (the surface direction from "
+        "the neighbouring returns), so beams grazing a wall do not erase it.",
+    )
 
     # --- observation model: map correlation -------------------------------------------
     offsets_k: int = Field(
@@ -150,6 +158,12 @@ class RunParams(BaseModel):
     # --- motion noise: sigma = frac * |increment| + floor, per scan ---------------------
     noise_xy_frac: float = Field(
         0.1, ge=0.0, description="xy noise std per metre of motion (paper: v/10)."
+    )
+    noise_xy_per_sqrt_m: float = Field(
+        0.0,
+        ge=0.0,
+        description="xy noise std (m) per square root of the metres of a step: a random "
+        "walk whose spread per metre is the same at any scan rate.",
     )
     noise_yaw_frac: float = Field(
         0.1, ge=0.0, description="Yaw noise std per radian of turn (paper: omega/10)."

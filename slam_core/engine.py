@@ -208,6 +208,7 @@ class SlamEngine:
                 p.noise_yaw_per_m,
                 p.noise_xy_floor,
                 p.noise_yaw_floor,
+                p.noise_xy_per_sqrt_m,
             )
             self.state.particles = predict(self.state.particles, inc, sigma, self.state.rng)
         t1 = time.perf_counter()
@@ -322,6 +323,7 @@ class SlamEngine:
             p.log_odds_hit,
             p.log_odds_free,
             p.log_odds_clamp,
+            p.free_stop,
         )
         self.state.counters["map_updates"] += 1
 
