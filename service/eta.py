@@ -12,11 +12,10 @@ def eta_all_stages(job: dict[str, Any]) -> float | None:
     Reads from the record: ``stages``, ``stage_weights`` (expected seconds of each stage,
     from the dataset's facts), ``stage_progress`` (fraction done of each),
     ``stage_seconds`` (seconds spent on each) and ``stage_pace`` (seconds per whole stage
-    at the pace of its latest step). A stage that has made progress is timed at its latest
-    pace (the first step of a job also opens the dataset and loads the compiled kernels, a
-    cost the later steps do not have), or without one at its mean rate; a stage not
-    started yet at the rate of the latest stage measured, expected seconds scaled by the
-    speed this job shows, so a slow machine or a heavy setting scales it too.
+    at the mean rate of its steps after the first, :func:`stage_accounts`). A stage that
+    has made progress is timed at its pace, or before it has one at its mean rate; a stage
+    not started yet at the rate of the latest stage measured, expected seconds scaled by
+    the speed this job shows, so a slow machine or a heavy setting scales it too.
     """
     weights: dict[str, float] = job.get("stage_weights") or {}
     fractions: dict[str, float] = dict(job.get("stage_progress") or {})
@@ -48,17 +47,30 @@ def stage_accounts(
     job: dict[str, Any], stage: str, seconds: float, fraction: float
 ) -> dict[str, dict[str, float]]:
     """The record's ``stage_progress``, ``stage_seconds`` and ``stage_pace`` after a step of
-    ``stage`` that took ``seconds`` and left the stage ``fraction`` done."""
+    ``stage`` that took ``seconds`` and left the stage ``fraction`` done.
+
+    The pace is the stage's mean rate over its steps after the first (the first step of a
+    job also opens the dataset and loads the compiled kernels; the steps' own costs vary
+    with what the drive does in them, so a mean, not the latest step). A stage's last
+    step also wraps it up (the final result, the next stage's plan): not counted."""
     progress = dict(job.get("stage_progress") or {})
     spent = dict(job.get("stage_seconds") or {})
     pace = dict(job.get("stage_pace") or {})
+    first = dict(job.get("stage_first") or {})
     fraction = min(max(fraction, 0.0), 1.0)
-    step = fraction - progress.get(stage, 0.0)
-    if step > 1e-6 and fraction < 1.0:  # a stage's last step also wraps it up (the final
-        pace[stage] = round(seconds / step, 3)  # result, the next stage's plan): not its pace
+    if stage not in first:
+        first[stage] = [round(seconds, 3), round(fraction, 6)]
+    elif fraction < 1.0 and fraction > first[stage][1] + 1e-6:
+        later = spent.get(stage, 0.0) + seconds - first[stage][0]
+        pace[stage] = round(later / (fraction - first[stage][1]), 3)
     progress[stage] = round(fraction, 6)
     spent[stage] = round(spent.get(stage, 0.0) + seconds, 3)
-    return {"stage_progress": progress, "stage_seconds": spent, "stage_pace": pace}
+    return {
+        "stage_progress": progress,
+        "stage_seconds": spent,
+        "stage_pace": pace,
+        "stage_first": first,
+    }
 
 
 def fan_out_accounts(

@@ -12,19 +12,22 @@ from typing import Any
 from slam_core.config import RunParams
 from slam_core.profiles import apply_profile
 
-# Expected seconds per unit of work, from bench/bench_eta.py on two stereo drives of
-# different lidar rates (bench/RESULTS.md, "Session 4: job ETA"). The ETA scales them by
-# the speed the job shows, so only their ratios matter. The filter costs a little on
-# every scan (prediction, frames) and much more on the scans it updates on (the
-# correlation search and the map update): a 20 Hz drive at 10 m/s updates on most scans,
-# a 100 Hz one on few. Render grows with the texture (its files, the overlay, the points)
-# and the frames (the video).
+# Expected seconds per unit of work on this 2-core machine when quiet, from
+# bench/bench_eta.py on stereo drives of 90 s (100 Hz), 120 s (20 Hz) and 1160 s (100 Hz)
+# (bench/RESULTS.md, "Session 4: job ETA"). The ETA scales them by the speed the job shows,
+# so only their ratios matter (and those depend on the load: under load the texture's
+# multi-threaded matcher loses more than the single-threaded filter). The filter costs a
+# little on every scan and more on the scans it updates on (the correlation search and
+# the map update): a 20 Hz drive at 10 m/s updates on most scans, a 100 Hz one on few.
+# Render grows with the texture (its files, the overlay, the points) and the frames.
 SECONDS_PER_SCAN_PER_100_PARTICLES = 1.9e-4
 SECONDS_PER_UPDATE_PER_100_PARTICLES = 5.2e-4
+# a frame draws the whole map so far: on average half the route's, growing with it
+SECONDS_PER_FRAME_PER_KM = 0.01
 SECONDS_PER_PAIR = 0.062
-SECONDS_RENDER_BASE = 0.3
+SECONDS_RENDER_BASE = 0.8
 SECONDS_RENDER_PER_FRAME = 0.01
-SECONDS_RENDER_PER_PAIR = 0.02
+SECONDS_RENDER_PER_PAIR = 0.013
 
 
 def effective_params(params: RunParams, facts: dict[str, Any]) -> dict[str, Any]:
@@ -57,6 +60,7 @@ def stage_weights(params: RunParams, facts: dict[str, Any]) -> dict[str, float]:
         scans * SECONDS_PER_SCAN_PER_100_PARTICLES + updates * SECONDS_PER_UPDATE_PER_100_PARTICLES
     )
     slam = per_100 * max(params.particles, 10) / 100.0
+    slam += frames * SECONDS_PER_FRAME_PER_KM * route_km(facts, scans)
     return {
         "slam": round(slam, 3),
         "texture": round(pairs * SECONDS_PER_PAIR, 3),
@@ -79,3 +83,10 @@ def expected_updates(params: RunParams, facts: dict[str, Any], scans: int) -> in
     if travel is None:
         return scans
     return round(scans * min(1.0, float(travel) / params.update_distance))
+
+
+def route_km(facts: dict[str, Any], scans: int) -> float:
+    """Kilometres driven over ``scans`` from the travel between scans the facts record (0
+    when they do not say)."""
+    travel = ((facts.get("profile") or {}).get("facts") or {}).get("travel_per_scan_m")
+    return 0.0 if travel is None else float(travel) * scans / 1000.0

@@ -43,15 +43,16 @@ def test_a_stage_slower_than_expected_counts_at_its_own_rate() -> None:
     assert eta_all_stages(record) == pytest.approx(60.0 + 5.0 * 2.0, abs=0.1)
 
 
-def test_the_pace_of_the_latest_step_wins_over_a_slow_first_one() -> None:
+def test_the_pace_leaves_out_a_slow_first_step() -> None:
     """The job's first step also opens the dataset and loads the kernels: once later steps
-    run at their pace, the ETA follows that pace, not the mean."""
+    ran, the ETA follows their mean pace, not the first step's."""
     weights = {"slam": 10.0, "texture": 60.0, "render": 5.0}
     job: dict[str, Any] = {"stages": STAGES, "stage_weights": weights, "stage": "slam"}
     job.update(stage_accounts(job, "slam", 4.0, 0.25))  # 2.5 s of work and 1.5 s of setup
-    job.update(stage_accounts(job, "slam", 2.5, 0.5))
+    job.update(stage_accounts(job, "slam", 3.0, 0.5))  # steps vary: their mean counts
+    job.update(stage_accounts(job, "slam", 2.0, 0.75))
     assert job["stage_pace"] == {"slam": 10.0}
-    assert eta_all_stages(job) == pytest.approx(5.0 + 65.0, abs=0.1)
+    assert eta_all_stages(job) == pytest.approx(2.5 + 65.0, abs=0.1)
 
 
 def test_no_eta_before_any_progress() -> None:
@@ -66,7 +67,8 @@ def test_stage_accounts_add_up() -> None:
     assert job == {
         "stage_progress": {"slam": 1.0},
         "stage_seconds": {"slam": 5.0},
-        "stage_pace": {"slam": 4.0},  # of the first step: the last one also wraps up
+        "stage_pace": {},  # none yet: the first step sets up, the last one wraps up
+        "stage_first": {"slam": [2.0, 0.5]},
     }
 
 
