@@ -43,7 +43,7 @@ def effective_params(params: RunParams, facts: dict[str, Any]) -> dict[str, Any]
         name = (facts.get("profile") or {}).get("name", "auto")
     if name == "auto":
         return params.model_dump(mode="json", exclude_unset=True)
-    effective, _ = apply_profile(params, name)
+    effective, _ = apply_profile(params, name, (facts.get("profile") or {}).get("facts"))
     return effective.model_dump(mode="json")
 
 

@@ -55,6 +55,25 @@ INDOOR: dict[str, Any] = {
     "loop_closure": True,
 }
 PROFILES: dict[str, dict[str, Any]] = {"car": {}, "indoor": INDOOR}
+# A car whose gyro holds its heading (a fibre-optic gyro: the matrix's drives drift 5-20
+# deg/h, a MEMS gyro hundreds): incidence-aware misses, motion noise with the same spread
+# per metre at any scan rate, and the gyro heading prior. On the accuracy matrix (24 cells,
+# bench/RESULTS.md, session 4) better than the defaults on 22 cells, worse on 2 (city
+# 100 Hz s2 0.30 -> 0.36 m, mixed 20 Hz s2 1.24 -> 1.66 m), mean aligned ATE 3.98 -> 0.86
+# m, worst 13.4 -> 2.05 m, cells worse than dead reckoning 15 -> 1. Without the heading
+# prior they lose on suburb and mixed, and the prior itself fails a gyro of 400-800 deg/h
+# (tests/test_engine.py), hence only for a gyro measured to be good.
+CAR_GOOD_GYRO: dict[str, Any] = {
+    "free_stop": 0.4,
+    "noise_xy_frac": 0.0,
+    "noise_xy_per_sqrt_m": 0.0212,
+    "heading_sigma_deg": 0.2,
+}
+# Heading drift while standing still (deg/h) up to which the gyro counts as good: a
+# fibre-optic gyro drifts 0.1-10 deg/h, a MEMS one hundreds; the matrix covers 5-20.
+GOOD_GYRO_MAX_DRIFT_DEG_H = 30.0
+# Seconds standing still needed to measure the drift.
+GYRO_MIN_STILL_S = 5
 
 # A vehicle whose 90th-percentile moving speed is below this is a walking-speed robot.
 INDOOR_MAX_SPEED_MPS = 3.0
@@ -73,6 +92,9 @@ class LogFacts:
     range_p99_m: float
     speed_p90_mps: float
     travel_per_scan_m: float
+    # median heading change over the whole seconds the vehicle stood still (deg/h; the
+    # gyro's drift, as the odometry integrates it), None with too few still seconds
+    still_heading_drift_deg_h: float | None = None
 
 
 @dataclass(frozen=True)
@@ -113,10 +135,13 @@ def log_facts(inputs: LogInputs) -> LogFacts:
     # per-sample speed over a microsecond step is meaningless
     if len(odo) > 1 and odo.t_ns[-1] - odo.t_ns[0] >= 2 * SECOND_NS:
         grid = np.arange(odo.t_ns[0], odo.t_ns[-1], SECOND_NS, dtype=np.int64)
-        xy = odo.interpolate(grid)[:, :2]
-        speed = np.hypot(*np.diff(xy, axis=0).T)
+        at = odo.interpolate(grid)
+        speed = np.hypot(*np.diff(at[:, :2], axis=0).T)
+        turn = np.abs(np.diff(at[:, 2]))[speed < 1e-3]
     else:
         speed = np.zeros(0)
+        turn = np.zeros(0)
+    drift = float(np.rad2deg(np.median(turn)) * 3600.0) if turn.size >= GYRO_MIN_STILL_S else None
     moving = speed[speed > 0.05]
     speed_p90 = float(np.percentile(moving, 90)) if moving.size else 0.0
     at_scans = odo.interpolate(t)[:, :2] if t.shape[0] > 1 else np.zeros((0, 2))
@@ -128,6 +153,7 @@ def log_facts(inputs: LogInputs) -> LogFacts:
         range_p99_m=range_p99,
         speed_p90_mps=speed_p90,
         travel_per_scan_m=travel,
+        still_heading_drift_deg_h=drift,
     )
 
 
@@ -147,14 +173,37 @@ def choose_profile(facts: LogFacts) -> tuple[str, tuple[str, ...]]:
     return "car", (f"{speed} >= {INDOOR_MAX_SPEED_MPS} m/s (road speed)", geometry, rate)
 
 
-def apply_profile(params: RunParams, name: str) -> tuple[RunParams, dict[str, Any]]:
-    """``params`` with profile ``name``'s values on every field the user did not set.
+def good_gyro(facts: dict[str, Any] | LogFacts | None) -> bool:
+    """The log's gyro held its heading while the vehicle stood still (measured, so False
+    when the facts do not say)."""
+    if facts is None:
+        return False
+    drift = (
+        facts.still_heading_drift_deg_h
+        if isinstance(facts, LogFacts)
+        else facts.get("still_heading_drift_deg_h")
+    )
+    return drift is not None and float(drift) <= GOOD_GYRO_MAX_DRIFT_DEG_H
+
+
+def profile_fields(name: str, facts: dict[str, Any] | LogFacts | None) -> dict[str, Any]:
+    """The values profile ``name`` sets, for a log with these facts."""
+    if name == "car" and good_gyro(facts):
+        return dict(CAR_GOOD_GYRO)
+    return dict(PROFILES[name])
+
+
+def apply_profile(
+    params: RunParams, name: str, facts: dict[str, Any] | LogFacts | None = None
+) -> tuple[RunParams, dict[str, Any]]:
+    """``params`` with profile ``name``'s values (for a log with ``facts``) on every field
+    the user did not set.
 
     The result names the profile and has every field set, so resolving it again changes
     nothing (a resumed job re-derives the same parameters).
     """
     given = params.model_fields_set
-    applied = {k: v for k, v in PROFILES[name].items() if k not in given}
+    applied = {k: v for k, v in profile_fields(name, facts).items() if k not in given}
     values = {**params.model_dump(), **applied, "profile": name}
     return RunParams.model_validate(values), applied
 
@@ -169,7 +218,15 @@ def resolve(params: RunParams, inputs: LogInputs) -> tuple[RunParams, ProfileCho
         name, reasons = choose_profile(facts)
     else:
         name, reasons = params.profile, ("set by the user",)
-    effective, applied = apply_profile(params, name)
+    effective, applied = apply_profile(params, name, facts)
+    if name == "car":
+        drift = facts.still_heading_drift_deg_h
+        reasons = (
+            *reasons,
+            "heading drift standing still "
+            + ("not measured" if drift is None else f"{drift:.1f} deg/h")
+            + (": a good gyro" if good_gyro(facts) else ": no gyro heading prior"),
+        )
     return effective, ProfileChoice(name, reasons, facts, applied)
 
 

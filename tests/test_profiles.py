@@ -9,10 +9,18 @@ from pathlib import Path
 import pytest
 from shared_paths import CARMEN
 
+from service.params import effective_params
 from slam_core.config import RunParams
 from slam_core.io.dataset import open_dataset
 from slam_core.pipeline import prepare_inputs, run_slam
-from slam_core.profiles import INDOOR, apply_profile, log_facts, resolve
+from slam_core.profiles import (
+    CAR_GOOD_GYRO,
+    INDOOR,
+    apply_profile,
+    good_gyro,
+    log_facts,
+    resolve,
+)
 from slam_core.synth import SynthConfig, generate_drive
 
 
@@ -33,9 +41,37 @@ def test_car_drive_gets_the_car_profile(car_drive: Path) -> None:
     facts = log_facts(inputs)
     assert facts.scan_rate_hz == pytest.approx(20.0, rel=0.05)
     assert facts.speed_p90_mps > 5.0 and facts.max_beam_elevation_deg > 20.0
+    # the generator's default gyro drifts 31-62 deg/h: more than a good one
+    assert facts.still_heading_drift_deg_h is not None and not good_gyro(facts)
     params, choice = resolve(RunParams(), inputs)
     assert choice.name == "car" and choice.applied == {}
     assert params == RunParams(profile="car")  # the defaults are the car profile
+    assert "no gyro heading prior" in choice.reasons[-1]
+
+
+@pytest.mark.parametrize(("bias_deg_h", "good"), [(10.0, True), (600.0, False)])
+def test_a_car_with_a_good_gyro_gets_the_heading_prior(
+    tmp_path: Path, bias_deg_h: float, good: bool
+) -> None:
+    """The drift measured while the car stands still tells a fibre-optic gyro (a few
+    deg/h) from a MEMS one (hundreds): only the first gets the heading prior and the
+    settings measured with it; options the user gives still win."""
+    drive = tmp_path / "drive"
+    config = SynthConfig(lidar_hz=20.0).with_gyro_bias_deg_h(bias_deg_h)
+    generate_drive(drive, 25.0, 4, config, progress=False)
+    inputs = _inputs(drive)
+    drift = log_facts(inputs).still_heading_drift_deg_h
+    assert drift is not None and 0.5 * bias_deg_h <= drift <= 1.5 * bias_deg_h
+    params, choice = resolve(RunParams(), inputs)
+    assert choice.name == "car" and choice.applied == (CAR_GOOD_GYRO if good else {})
+    assert (params.heading_sigma_deg is not None) is good
+    given, _ = resolve(RunParams(heading_sigma_deg=None, free_stop=0.0), inputs)
+    assert given.heading_sigma_deg is None and given.free_stop == 0.0
+    # the service applies the same from the facts stored at ingest
+    effective = effective_params(RunParams(), {"profile": choice.to_json()})
+    assert {k: effective[k] for k in CAR_GOOD_GYRO} == {
+        k: getattr(params, k) for k in CAR_GOOD_GYRO
+    }
 
 
 @pytest.mark.parametrize("log", ["intel", "aces"])
@@ -60,7 +96,8 @@ def test_explicit_options_win_and_resolving_is_idempotent() -> None:
     assert again == params and second.applied == {}
     # a profile forced by the user is applied whatever the data says
     forced, forced_choice = resolve(RunParams(profile="car"), inputs)
-    assert forced == RunParams(profile="car") and forced_choice.reasons == ("set by the user",)
+    assert forced == apply_profile(RunParams(), "car", forced_choice.facts)[0]
+    assert forced_choice.name == "car" and forced_choice.reasons[0] == "set by the user"
     indoor, _ = apply_profile(RunParams(), "indoor")
     assert indoor.profile == "indoor" and indoor.resolution == INDOOR["resolution"]
 
