@@ -57,8 +57,9 @@ class Extent(BaseModel):
 class ProfilePublic(BaseModel):
     name: str = Field(description="'car' or 'indoor'.")
     reasons: list[str]
-    facts: dict[str, float | int] = Field(
-        description="Measured on the log: scan rate, beams, beam elevation, ranges, speed."
+    facts: dict[str, float | int | None] = Field(
+        description="Measured on the log: scan rate, beams, beam elevation, ranges, speed, "
+        "the heading drift standing still (None: the log never stood still long enough)."
     )
     applied: dict[str, Any] = Field(description="What the profile sets over the defaults.")
 
