@@ -107,10 +107,12 @@ def test_upload_run_watch_and_inspect(
         value = _progress(page)
         if value >= 0 and (not seen or value != seen[-1]):
             seen.append(value)
-            if 0 < value < 100 and not preview_seen and not page.is_hidden("#live-preview"):
-                preview_seen = True
-                shot(page, "03-running")
-        time.sleep(0.1)
+        # looked for on every poll, not only when the progress moves: a fast job's chunks
+        # leave the preview on screen for a few polls only
+        if 0 < value < 100 and not preview_seen and not page.is_hidden("#live-preview"):
+            preview_seen = True
+            shot(page, "03-running")
+        time.sleep(0.05)
     assert _progress(page) == 100.0
     assert any(0 < v < 100 for v in seen), f"no intermediate progress shown: {seen}"
     assert seen == sorted(seen), f"progress went backwards: {seen}"
