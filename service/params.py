@@ -73,20 +73,27 @@ def stage_weights(params: RunParams, facts: dict[str, Any]) -> dict[str, float]:
     }
 
 
+def travel_per_scan(facts: dict[str, Any]) -> float | None:
+    """Metres travelled between scans, as the dataset's profile facts record (None when
+    the ingest did not measure them)."""
+    travel = ((facts.get("profile") or {}).get("facts") or {}).get("travel_per_scan_m")
+    return None if travel is None else float(travel)
+
+
 def expected_updates(params: RunParams, facts: dict[str, Any], scans: int) -> int:
     """How many of ``scans`` the filter is expected to update on: every one without an
     update spacing, else one per ``update_distance`` of the travel between scans the
     dataset's facts record (all of them when the facts do not say)."""
     if params.update_distance <= 0.0:
         return scans
-    travel = ((facts.get("profile") or {}).get("facts") or {}).get("travel_per_scan_m")
+    travel = travel_per_scan(facts)
     if travel is None:
         return scans
-    return round(scans * min(1.0, float(travel) / params.update_distance))
+    return round(scans * min(1.0, travel / params.update_distance))
 
 
 def route_km(facts: dict[str, Any], scans: int) -> float:
     """Kilometres driven over ``scans`` from the travel between scans the facts record (0
     when they do not say)."""
-    travel = ((facts.get("profile") or {}).get("facts") or {}).get("travel_per_scan_m")
-    return 0.0 if travel is None else float(travel) * scans / 1000.0
+    travel = travel_per_scan(facts)
+    return 0.0 if travel is None else travel * scans / 1000.0
