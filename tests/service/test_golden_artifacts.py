@@ -86,8 +86,20 @@ def _without_clock(node: Any) -> Any:
     return [_without_clock(v) for v in node] if isinstance(node, list) else node
 
 
+def _rounded(node: Any) -> Any:
+    """Floats to 7 significant digits: the statistics of summary.json (N_eff, trajectory
+    errors) go through BLAS and SIMD math whose kernel numpy picks per CPU, so they differ
+    in the last bits from machine to machine while the trajectory and map are the same
+    bytes (measured: OPENBLAS_CORETYPE=Sandybridge against Haswell, relative 1e-12)."""
+    if isinstance(node, float):
+        return float(f"{node:.7g}")
+    if isinstance(node, dict):
+        return {k: _rounded(v) for k, v in node.items()}
+    return [_rounded(v) for v in node] if isinstance(node, list) else node
+
+
 def _stable_summary(path: Path) -> str:
-    summary = _without_clock(json.loads(path.read_text()))
+    summary = _rounded(_without_clock(json.loads(path.read_text())))
     summary["dataset"].pop("root", None)
     return _sha(json.dumps(summary, sort_keys=True).encode())
 
