@@ -68,6 +68,7 @@ print(json.dumps({
     "aligned_m": (s.get("trajectory_error") or {}).get("slam", {}).get("aligned", {}).get("rmse"),
     "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     "sha256": digest.hexdigest()[:16], "particles": params.particles,
+    "timings": {k: v for k, v in s["timings_s"].items() if isinstance(v, float)},
 }))
 """
 
@@ -125,6 +126,8 @@ def main(argv: list[str] | None = None) -> int:
                 f"sha {r['sha256']}",
                 flush=True,
             )
+            parts = {"wall": r["wall_s"], **r["timings"]}
+            print("  seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in parts.items()), flush=True)
         same = {r["sha256"] for r in rows if r["drive"] == drive.name}
         print(f"{drive.name}: {'identical' if len(same) == 1 else 'DIFFERENT'} results", flush=True)
     if args.reference_seconds > 0 and drives:

@@ -225,6 +225,18 @@ def write_run_files(
 ) -> list[Path]:
     """The trajectories (TUM, CSV, KITTI), the map files (``write_map``) and summary.json;
     returns the paths written."""
+    written = write_run_data(out_dir, trajectory, dead_reckoning, grid, texture)
+    return [*written, write_summary(out_dir, summary)]
+
+
+def write_run_data(
+    out_dir: Path,
+    trajectory: Trajectory,
+    dead_reckoning: Trajectory,
+    grid: TiledGrid,
+    texture: TextureImage | None = None,
+) -> list[Path]:
+    """:func:`write_run_files` without the summary (whose timings may wait for these)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
     tum = out_dir / "trajectory.tum"
@@ -237,10 +249,13 @@ def write_run_files(
     written.append(dr)
     paths = {"path": trajectory.xy, "dead_reckoning": dead_reckoning.xy}
     written += write_map(out_dir, grid, paths, texture)
+    return written
+
+
+def write_summary(out_dir: Path, summary: dict[str, Any]) -> Path:
     js = out_dir / "summary.json"
     js.write_text(json.dumps(summary, indent=2, default=_json_default))
-    written.append(js)
-    return written
+    return js
 
 
 def _json_default(obj: object) -> object:

@@ -9,8 +9,11 @@ encoded by the ffmpeg that the imageio-ffmpeg wheel ships; the preview is an ani
 
 from __future__ import annotations
 
+import contextlib
 import subprocess
+import tempfile
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -70,6 +73,29 @@ def _coarse_blocks(
                     out[(r - r0) * k + a, (c - c0) * k + b] = hi if hi > 0 else lo
 
 
+@dataclass(frozen=True)
+class FrameView:
+    """What a frame needs of the map, taken at its scan: (H, W) float32 coarse log-odds
+    (row 0 = lowest y), the world (x, y) of its lower-left corner (m) and its cell size (m).
+    Drawing from it needs no grid, so a frame can be drawn while the engine moves on."""
+
+    log_odds: np.ndarray
+    origin: np.ndarray
+    cell: float
+
+
+def frame_view(grid: TiledGrid, max_side: int = 1024) -> FrameView:
+    """The grid's seen part (allocated tiles, not the table's growth slack) at the
+    smallest power-of-two reduction that fits ``max_side`` pixels."""
+    rows, cols = np.nonzero(grid.table >= 0)
+    span = (max(np.ptp(rows), np.ptp(cols)) + 1) * grid.tile_size if rows.size else 1
+    factor = 1
+    while span / factor > max_side and factor < grid.tile_size:
+        factor *= 2
+    lo, origin = coarse_map(grid, factor)
+    return FrameView(lo, origin, grid.resolution * factor)
+
+
 def render_frame(
     grid: TiledGrid,
     path_xy: np.ndarray,
@@ -85,14 +111,18 @@ def render_frame(
     ``texture``: (RGB image north up, coverage mask, lower-left world corner, cell size)
     painted under free cells where it has colour.
     """
-    # The size of the seen part (allocated tiles), not of the table with its growth slack.
-    rows, cols = np.nonzero(grid.table >= 0)
-    span = (max(np.ptp(rows), np.ptp(cols)) + 1) * grid.tile_size if rows.size else 1
-    factor = 1
-    while span / factor > max_side and factor < grid.tile_size:
-        factor *= 2
-    lo, origin = coarse_map(grid, factor)
-    cell = grid.resolution * factor
+    return draw_frame(frame_view(grid, max_side), path_xy, particles, texture, caption)
+
+
+def draw_frame(
+    view: FrameView,
+    path_xy: np.ndarray,
+    particles: np.ndarray | None = None,
+    texture: tuple[np.ndarray, np.ndarray, tuple[float, float], float] | None = None,
+    caption: str = "",
+) -> np.ndarray:
+    """:func:`render_frame` from a :class:`FrameView` (same arguments otherwise)."""
+    lo, origin, cell = view.log_odds, view.origin, view.cell
     img = np.empty((*lo.shape, 3), np.uint8)
     img[:] = COLOURS["unknown"]
     img[lo < 0] = COLOURS["free"]
@@ -146,76 +176,116 @@ def _letterbox(rgb: np.ndarray, width: int, height: int) -> np.ndarray:
     return canvas
 
 
-def _encode(
-    frames: Sequence[Path], out: Path, size: tuple[int, int], fps: float, codec_args: list[str]
-) -> Path:
-    width, height = size
-    cmd = [
-        _ffmpeg(),
-        "-y",
-        "-loglevel",
-        "error",
-        "-f",
-        "rawvideo",
-        "-pix_fmt",
-        "rgb24",
-        "-s",
-        f"{width}x{height}",
-        "-r",
-        f"{fps:g}",
-        "-i",
-        "-",
-        *codec_args,
-        str(out),
-    ]
-    proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stderr=subprocess.PIPE)
-    assert proc.stdin is not None
+MP4_SIZE, PREVIEW_SIZE = (1280, 720), (480, 270)
+MP4_ARGS = ["-c:v", "libx264", "-preset", "veryfast", "-crf", "23", "-pix_fmt", "yuv420p",
+            "-movflags", "+faststart"]  # fmt: skip
+PREVIEW_ARGS = ["-c:v", "libwebp_anim", "-loop", "0", "-quality", "70", "-an"]
+PREVIEW_FPS, PREVIEW_FRAMES = 8.0, 60
+
+
+class _Encoder:
+    """An ffmpeg process encoding raw RGB frames of ``size``, letterboxed, into ``out``.
+    Its messages go to a file: a pipe left unread could fill while frames are written to
+    another encoder."""
+
+    def __init__(self, out: Path, size: tuple[int, int], fps: float, codec_args: list[str]):
+        width, height = size
+        raw = ["-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{width}x{height}", "-r", f"{fps:g}"]
+        cmd = [_ffmpeg(), "-y", "-loglevel", "error", *raw, "-i", "-", *codec_args, str(out)]
+        self.out, self.size = out, size
+        self._log = tempfile.TemporaryFile()  # noqa: SIM115  (closed by close())
+        self._proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stderr=self._log)
+
+    def add(self, rgb: np.ndarray) -> None:
+        assert self._proc.stdin is not None
+        self._proc.stdin.write(_letterbox(rgb, *self.size).tobytes())
+
+    def close(self) -> Path:
+        """Wait for the file; a SlamError with ffmpeg's message if it failed."""
+        if self._proc.stdin is not None:
+            # A broken pipe means ffmpeg ended early; its code and message say why.
+            with contextlib.suppress(BrokenPipeError):
+                self._proc.stdin.close()
+        code = self._proc.wait()
+        self._log.seek(0)
+        err = self._log.read().decode(errors="replace")
+        self._log.close()
+        if code != 0:
+            raise SlamError(f"ffmpeg failed writing {self.out.name}: {err.strip()[:500]}")
+        return self.out
+
+
+def _read_frame(path: Path) -> np.ndarray:
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise SlamError(f"cannot read frame {path}")
+    return bgr[:, :, ::-1]
+
+
+def _encode_all(frames: Sequence[Path], encoders: list[tuple[_Encoder, set[int] | None]]) -> None:
+    """Each frame decoded once and given to every encoder whose picks (None: all) hold its
+    index; the encoders (separate processes) run side by side."""
     try:
-        for frame in frames:
-            bgr = cv2.imread(str(frame), cv2.IMREAD_COLOR)
-            if bgr is None:
-                raise SlamError(f"cannot read frame {frame}")
-            proc.stdin.write(_letterbox(bgr[:, :, ::-1], width, height).tobytes())
+        for i, frame in enumerate(frames):
+            rgb = _read_frame(frame)
+            for encoder, picks in encoders:
+                if picks is None or i in picks:
+                    encoder.add(rgb)
     finally:
-        proc.stdin.close()
-        err = proc.stderr.read().decode() if proc.stderr else ""
-        code = proc.wait()
-    if code != 0:
-        raise SlamError(f"ffmpeg failed writing {out.name}: {err.strip()[:500]}")
-    return out
+        # Every encoder is closed even when one failed; the first failure is raised.
+        errors: list[SlamError] = []
+        for encoder, _ in encoders:
+            try:
+                encoder.close()
+            except SlamError as exc:
+                errors.append(exc)
+        if errors:
+            raise errors[0]
+
+
+def preview_picks(n_frames: int, max_frames: int = PREVIEW_FRAMES) -> list[int]:
+    """The evenly spread frame indices the preview shows."""
+    return [
+        int(i)
+        for i in np.unique(np.linspace(0, n_frames - 1, min(max_frames, n_frames)).astype(int))
+    ]
 
 
 def write_video(
-    frames: Sequence[Path], out: Path, fps: float = 20.0, size: tuple[int, int] = (1280, 720)
+    frames: Sequence[Path], out: Path, fps: float = 20.0, size: tuple[int, int] = MP4_SIZE
 ) -> Path:
     """H.264 MP4 of the frame PNGs, letterboxed to ``size`` (even sides, browser-safe)."""
     if not frames:
         raise SlamError("no frames to make a video from")
-    args = [
-        "-c:v",
-        "libx264",
-        "-preset",
-        "veryfast",
-        "-crf",
-        "23",
-        "-pix_fmt",
-        "yuv420p",
-        "-movflags",
-        "+faststart",
-    ]
-    return _encode(frames, out, size, fps, args)
+    _encode_all(frames, [(_Encoder(out, size, fps, MP4_ARGS), None)])
+    return out
 
 
 def write_preview(
     frames: Sequence[Path],
     out: Path,
-    max_frames: int = 60,
-    fps: float = 8.0,
-    size: tuple[int, int] = (480, 270),
+    max_frames: int = PREVIEW_FRAMES,
+    fps: float = PREVIEW_FPS,
+    size: tuple[int, int] = PREVIEW_SIZE,
 ) -> Path:
     """A small looping animated WebP of at most ``max_frames`` evenly picked frames."""
     if not frames:
         raise SlamError("no frames to make a preview from")
-    pick = np.unique(np.linspace(0, len(frames) - 1, min(max_frames, len(frames))).astype(int))
-    args = ["-c:v", "libwebp_anim", "-loop", "0", "-quality", "70", "-an"]
-    return _encode([frames[i] for i in pick], out, size, fps, args)
+    picks = preview_picks(len(frames), max_frames)
+    _encode_all([frames[i] for i in picks], [(_Encoder(out, size, fps, PREVIEW_ARGS), None)])
+    return out
+
+
+def write_video_and_preview(
+    frames: Sequence[Path], mp4: Path, webp: Path, fps: float = 20.0
+) -> list[Path]:
+    """:func:`write_video` and :func:`write_preview` (default sizes) in one pass over the
+    frames, the same bytes: each PNG is decoded once and both encoders run at once."""
+    if not frames:
+        raise SlamError("no frames to make a video from")
+    encoders = [
+        (_Encoder(mp4, MP4_SIZE, fps, MP4_ARGS), None),
+        (_Encoder(webp, PREVIEW_SIZE, PREVIEW_FPS, PREVIEW_ARGS), set(preview_picks(len(frames)))),
+    ]
+    _encode_all(frames, encoders)
+    return [mp4, webp]

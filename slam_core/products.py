@@ -10,12 +10,19 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
-from slam_core.artifacts import TextureImage, write_run_files
+from slam_core.artifacts import TextureImage, write_run_data, write_summary
 from slam_core.engine import SlamEngine
-from slam_core.frames import frame_caption, render_frame, write_png, write_preview, write_video
+from slam_core.frames import (
+    draw_frame,
+    frame_caption,
+    frame_view,
+    write_png,
+    write_video_and_preview,
+)
 from slam_core.io.dataset import Dataset
 from slam_core.rerun_log import write_recording
 from slam_core.result import RunResult
@@ -36,18 +43,29 @@ def frame_path(folder: Path, scans_done: int) -> Path:
     return folder / FRAME_NAME.format(scans_done)
 
 
-def write_engine_frame(engine: SlamEngine, folder: Path, max_side: int) -> Path:
-    """The engine's current map, path so far and particles as a frame PNG."""
+def engine_frame(engine: SlamEngine, folder: Path, max_side: int) -> Callable[[], Path]:
+    """The engine's current map, path so far and particles, taken now; the returned call
+    draws them and writes the frame PNG, and may run while the engine moves on."""
     folder.mkdir(parents=True, exist_ok=True)
     path = frame_path(folder, engine.scans_done)
     done = engine.scans_done
-    trajectory_xy = engine.poses[:done, :2]
+    trajectory_xy = engine.poses[:done, :2].copy()
+    particles = engine.particles.copy()
     stamps, stride = engine.inputs.scan_t, engine.params.scan_stride
     elapsed = (int(stamps[(done - 1) * stride]) - int(stamps[0])) / 1e9 if done else 0.0
     caption = frame_caption(elapsed, done, engine.n_scans)
-    frame = render_frame(engine.grid, trajectory_xy, engine.particles, max_side, caption=caption)
-    write_png(path, frame)
-    return path
+    view = frame_view(engine.grid, max_side)
+
+    def draw() -> Path:
+        write_png(path, draw_frame(view, trajectory_xy, particles, caption=caption))
+        return path
+
+    return draw
+
+
+def write_engine_frame(engine: SlamEngine, folder: Path, max_side: int) -> Path:
+    """The engine's current map, path so far and particles as a frame PNG."""
+    return engine_frame(engine, folder, max_side)()
 
 
 def run_with_frames(
@@ -60,25 +78,38 @@ def run_with_frames(
     timings: dict[str, float] | None = None,
 ) -> int:
     """``engine.run(max_scans)``, stopping at every multiple of ``every`` processed scans to
-    write a frame (and at the very end of the run). Returns the scans processed; adds the
-    seconds of the filter (``engine``) and of the frames (``frames``) to ``timings``."""
+    write a frame (and at the very end of the run). Returns the scans processed once every
+    frame is written; adds the seconds of the filter (``engine``) and those the frames
+    kept it waiting (``frames``) to ``timings``.
+
+    A frame's map is taken at its scan; it is drawn and written on a thread while the
+    filter (compiled kernels that release the GIL) goes on, one frame at a time."""
     target = (
         engine.n_scans if max_scans is None else min(engine.n_scans, engine.scans_done + max_scans)
     )
     processed = 0
     filter_s = frames_s = 0.0
-    while engine.scans_done < target:
-        stop = target
-        if frames_dir is not None and every > 0:
-            stop = min(target, (engine.scans_done // every + 1) * every)
-        began = time.perf_counter()
-        processed += engine.run(stop - engine.scans_done, progress=progress)
-        drawn = time.perf_counter()
-        filter_s += drawn - began
-        at_mark = frames_dir is not None and every > 0 and engine.scans_done % every == 0
-        if frames_dir is not None and (at_mark or engine.done):
-            write_engine_frame(engine, frames_dir, max_side)
-            frames_s += time.perf_counter() - drawn
+    with ThreadPoolExecutor(max_workers=1) as painter:
+        drawing: Future[Path] | None = None
+        while engine.scans_done < target:
+            stop = target
+            if frames_dir is not None and every > 0:
+                stop = min(target, (engine.scans_done // every + 1) * every)
+            began = time.perf_counter()
+            processed += engine.run(stop - engine.scans_done, progress=progress)
+            drawn = time.perf_counter()
+            filter_s += drawn - began
+            at_mark = frames_dir is not None and every > 0 and engine.scans_done % every == 0
+            if frames_dir is not None and (at_mark or engine.done):
+                draw = engine_frame(engine, frames_dir, max_side)
+                if drawing is not None:
+                    drawing.result()
+                drawing = painter.submit(draw)
+                frames_s += time.perf_counter() - drawn
+        waited = time.perf_counter()
+        if drawing is not None:
+            drawing.result()
+        frames_s += time.perf_counter() - waited
     if timings is not None:
         timings["engine"] = timings.get("engine", 0.0) + filter_s
         timings["frames"] = timings.get("frames", 0.0) + frames_s
@@ -119,10 +150,12 @@ def write_video_products(frames_dir: Path, out_dir: Path, fps: float) -> list[Pa
     frames = sorted(frames_dir.glob("frame_*.png"))
     if not frames:
         return []
-    return [
-        write_video(frames, out_dir / "slam.mp4", fps=fps),
-        write_preview(frames, out_dir / "preview.webp"),
-    ]
+    return write_video_and_preview(frames, out_dir / "slam.mp4", out_dir / "preview.webp", fps)
+
+
+def _timed_video(frames_dir: Path, out_dir: Path, fps: float) -> tuple[list[Path], float]:
+    began = time.perf_counter()
+    return write_video_products(frames_dir, out_dir, fps), time.perf_counter() - began
 
 
 def finish_run(
@@ -139,56 +172,72 @@ def finish_run(
     Rerun recording when ``params.rerun``, then trajectories, map files and the summary
     with all their facts (``artifacts.write_run_files``). ``frames_dir`` may lie inside
     ``out_dir`` (``slam run``) or not. Each stage has its own figure in
-    ``timings_s``: ``render`` is the files, not the video or the texture pairs. The builder
-    is let go once its texture is written: a caller keeping no reference to it frees the
-    texture's tiles before the map pictures are drawn."""
+    ``timings_s``: ``render`` is the files, not the video or the texture pairs; the video
+    is encoded on a thread (ffmpeg in its own processes) while the files are written, so
+    ``total`` counts that stretch once. The builder is let go once its texture is written:
+    a caller keeping no reference to it frees the texture's tiles before the map pictures
+    are drawn."""
     began = time.perf_counter()
     trajectory, grid, _ = result
     out_dir.mkdir(parents=True, exist_ok=True)
     summary = summarise(result, dataset, params, timings, odometry)
     timing = summary.setdefault("timings_s", {})
-    paths: list[Path] = []
-    texture = None
-    added = 0.0
-    if builder is not None:
-        tex_paths, tex_stats, texture = texture_products(out_dir, builder, dataset, trajectory)
-        paths += tex_paths
-        # Timings vary from run to run; they live with the others, the rest is reproducible.
-        timing["texture"] = tex_stats.pop("seconds")
-        timing["texture_per_pair"] = tex_stats.pop("seconds_per_pair")
-        added += timing["texture"]
-        summary["texture"] = tex_stats
-        # The tiles' sums are done with (the mean image is what the map files use): a
-        # caller that does not keep the builder (the render stage) gets their memory back.
-        builder = None
-    video_s = 0.0
-    if frames_dir is not None:
-        started = time.perf_counter()
-        frames = sorted(frames_dir.glob("frame_*.png"))
-        video = write_video_products(frames_dir, out_dir, params.video_fps) if params.video else []
-        paths += video
-        summary["frames"] = {
-            "count": len(frames),
-            "every_scans": params.frame_every,
-            "video": [p.name for p in video],
-        }
-        video_s = time.perf_counter() - started
-        timing["video"] = round(video_s, 3)
-    dead_reckoning = Trajectory(trajectory.t_ns.copy(), odometry.interpolate(trajectory.t_ns))
-    rerun_s = 0.0
-    if params.rerun:
-        started = time.perf_counter()
-        paths.append(
-            write_recording(out_dir / "run.rrd", dataset, trajectory, dead_reckoning, grid, params)
-        )
-        rerun_s = time.perf_counter() - started
-        timing["rerun"] = round(rerun_s, 3)
-    # The files' own time is known only once written; the summary is written with them, so
-    # it carries the time up to here (pictures and files after this are a few ms).
-    timing["render"] = round(time.perf_counter() - began - video_s - rerun_s, 3)
-    timing["total"] = timing.get("total", 0.0) + added + video_s + rerun_s + timing["render"]
+    frames = sorted(frames_dir.glob("frame_*.png")) if frames_dir is not None else []
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        video = None
+        if frames_dir is not None and params.video and frames:
+            video = pool.submit(_timed_video, frames_dir, out_dir, params.video_fps)
+        paths, texture, texture_s = _texture_files(out_dir, builder, dataset, trajectory, summary)
+        builder = None  # see the docstring: the texture's tiles can go
+        if texture_s is not None:
+            timing["texture"], timing["texture_per_pair"] = texture_s
+        if frames_dir is not None:
+            summary["frames"] = {
+                "count": len(frames),
+                "every_scans": params.frame_every,
+                "video": ["slam.mp4", "preview.webp"] if video is not None else [],
+            }
+        dead_reckoning = Trajectory(trajectory.t_ns.copy(), odometry.interpolate(trajectory.t_ns))
+        rerun: list[Path] = []
+        rerun_s = 0.0
+        if params.rerun:
+            started = time.perf_counter()
+            rerun.append(
+                write_recording(
+                    out_dir / "run.rrd", dataset, trajectory, dead_reckoning, grid, params
+                )
+            )
+            rerun_s = time.perf_counter() - started
+        files = write_run_data(out_dir, trajectory, dead_reckoning, grid, texture)
+        timing["render"] = round(time.perf_counter() - began - rerun_s, 3)
+        if frames_dir is not None:
+            video_paths, video_s = video.result() if video is not None else ([], 0.0)
+            paths += video_paths
+            timing["video"] = round(video_s, 3)
+        if params.rerun:
+            timing["rerun"] = round(rerun_s, 3)
+    added = texture_s[0] if texture_s is not None else 0.0
+    timing["total"] = timing.get("total", 0.0) + added + time.perf_counter() - began
     if timing["total"] > 0:
         summary.setdefault("scans_per_second", {})["end_to_end"] = (
             summary.get("scans_processed", 0) / timing["total"]
         )
-    return write_run_files(out_dir, trajectory, dead_reckoning, grid, summary, texture) + paths
+    return [*files, write_summary(out_dir, summary), *paths, *rerun]
+
+
+def _texture_files(
+    out_dir: Path,
+    builder: TextureBuilder | None,
+    dataset: Dataset,
+    trajectory: Trajectory,
+    summary: dict[str, Any],
+) -> tuple[list[Path], TextureImage | None, tuple[float, float | None] | None]:
+    """The texture artefacts, the texture as a picture for the map files, and the stage's
+    (seconds, seconds per pair); the texture summary goes into ``summary``."""
+    if builder is None:
+        return [], None, None
+    paths, stats, texture = texture_products(out_dir, builder, dataset, trajectory)
+    # Timings vary from run to run; they live with the others, the rest is reproducible.
+    seconds = (stats.pop("seconds"), stats.pop("seconds_per_pair"))
+    summary["texture"] = stats
+    return paths, texture, seconds
