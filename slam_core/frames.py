@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import subprocess
 import tempfile
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -289,3 +290,44 @@ def write_video_and_preview(
     ]
     _encode_all(frames, encoders)
     return [mp4, webp]
+
+
+class VideoStream:
+    """slam.mp4 and preview.webp encoded while the frames are drawn, the same bytes as
+    :func:`write_video_and_preview` on the written frames: ``n_frames`` (the schedule's
+    count, known before the run) places the preview's picks. Frames come in order."""
+
+    def __init__(self, mp4: Path, webp: Path, n_frames: int, fps: float = 20.0) -> None:
+        if n_frames < 1:
+            raise SlamError("no frames to make a video from")
+        self.paths = [mp4, webp]
+        self.n_frames, self.added = n_frames, 0
+        self.seconds = 0.0
+        self._picks = set(preview_picks(n_frames))
+        self._mp4 = _Encoder(mp4, MP4_SIZE, fps, MP4_ARGS)
+        self._webp = _Encoder(webp, PREVIEW_SIZE, PREVIEW_FPS, PREVIEW_ARGS)
+
+    def add(self, rgb: np.ndarray) -> None:
+        """The next frame, (H, W, 3) uint8 RGB as written to its PNG."""
+        began = time.perf_counter()
+        self._mp4.add(rgb)
+        if self.added in self._picks:
+            self._webp.add(rgb)
+        self.added += 1
+        self.seconds += time.perf_counter() - began
+
+    def close(self) -> list[Path]:
+        """Wait for both files; a SlamError if an encoder failed or frames are missing."""
+        began = time.perf_counter()
+        errors = []
+        for encoder in (self._mp4, self._webp):
+            try:
+                encoder.close()
+            except SlamError as exc:
+                errors.append(exc)
+        self.seconds += time.perf_counter() - began
+        if errors:
+            raise errors[0]
+        if self.added != self.n_frames:
+            raise SlamError(f"the video got {self.added} frames of {self.n_frames}")
+        return self.paths

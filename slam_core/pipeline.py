@@ -7,6 +7,7 @@ summary. ``run_slam`` chains the three with a progress bar.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 from pathlib import Path
@@ -18,9 +19,11 @@ from slam_core.artifacts import write_run_files
 from slam_core.backend import final_result
 from slam_core.config import RunParams
 from slam_core.engine import SlamEngine, SlamInputs
+from slam_core.errors import SlamError
+from slam_core.frames import VideoStream
 from slam_core.io.dataset import Dataset, open_dataset
 from slam_core.motion import odometry_of
-from slam_core.products import finish_run, new_texture_builder, run_with_frames
+from slam_core.products import finish_run, frames_ahead, new_texture_builder, run_with_frames
 from slam_core.profiles import resolve as resolve_profile
 from slam_core.result import RunResult
 from slam_core.summary import summarise
@@ -62,6 +65,20 @@ def write_artifacts(
     return write_run_files(Path(out_dir), traj, dr, grid, summary)
 
 
+def _video_stream(
+    out: Path, frames: Path | None, params: RunParams, n_frames: int
+) -> VideoStream | None:
+    """The video encoded while the frames are drawn, when there is one to make and the
+    frames folder holds no frames of an earlier run (those would be in the video too:
+    ``finish_run`` then encodes from the folder as before)."""
+    if not params.video or frames is None or n_frames == 0:
+        return None
+    if frames.is_dir() and any(frames.glob("frame_*.png")):
+        return None
+    out.mkdir(parents=True, exist_ok=True)
+    return VideoStream(out / "slam.mp4", out / "preview.webp", n_frames, params.video_fps)
+
+
 def run_slam(
     dataset_path: str | Path, out_dir: str | Path, params: RunParams, progress: bool = True
 ) -> dict[str, Any]:
@@ -80,18 +97,28 @@ def run_slam(
     timings["prepare"] = t2 - t1
     out = Path(out_dir)
     frames = out / "frames" if params.frame_every > 0 else None
-    with tqdm(
-        total=engine.n_scans, unit="scan", disable=not progress, desc="slam", smoothing=0.05
-    ) as bar:
-        run_with_frames(
-            engine,
-            None,
-            frames,
-            params.frame_every,
-            params.frame_max_side,
-            progress=bar.update,
-            timings=timings,
-        )
+    video = _video_stream(out, frames, params, frames_ahead(engine, params.frame_every))
+    try:
+        with tqdm(
+            total=engine.n_scans, unit="scan", disable=not progress, desc="slam", smoothing=0.05
+        ) as bar:
+            run_with_frames(
+                engine,
+                None,
+                frames,
+                params.frame_every,
+                params.frame_max_side,
+                progress=bar.update,
+                timings=timings,
+                video=video,
+            )
+    except BaseException:
+        if video is not None:
+            with contextlib.suppress(SlamError):
+                video.close()
+        raise
+    if video is not None:
+        video.close()
     t3 = time.perf_counter()
     result = final_result(engine, params)
     timings["backend"] = time.perf_counter() - t3
@@ -100,7 +127,7 @@ def run_slam(
     if builder is not None:
         with tqdm(total=builder.total, unit="pair", disable=not progress, desc="texture") as bar:
             builder.run(progress=bar.update)
-    paths = finish_run(out, result, dataset, params, timings, odometry, frames, builder)
+    paths = finish_run(out, result, dataset, params, timings, odometry, frames, builder, video)
     summary: dict[str, Any] = json.loads((out / "summary.json").read_text())
     summary["files"] = [str(p) for p in paths]
     return summary

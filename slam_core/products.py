@@ -17,6 +17,7 @@ from typing import Any
 from slam_core.artifacts import TextureImage, write_run_data, write_summary
 from slam_core.engine import SlamEngine
 from slam_core.frames import (
+    VideoStream,
     draw_frame,
     frame_caption,
     frame_view,
@@ -43,9 +44,12 @@ def frame_path(folder: Path, scans_done: int) -> Path:
     return folder / FRAME_NAME.format(scans_done)
 
 
-def engine_frame(engine: SlamEngine, folder: Path, max_side: int) -> Callable[[], Path]:
+def engine_frame(
+    engine: SlamEngine, folder: Path, max_side: int, video: VideoStream | None = None
+) -> Callable[[], Path]:
     """The engine's current map, path so far and particles, taken now; the returned call
-    draws them and writes the frame PNG, and may run while the engine moves on."""
+    draws them, writes the frame PNG (and gives it to ``video``), and may run while the
+    engine moves on."""
     folder.mkdir(parents=True, exist_ok=True)
     path = frame_path(folder, engine.scans_done)
     done = engine.scans_done
@@ -57,7 +61,10 @@ def engine_frame(engine: SlamEngine, folder: Path, max_side: int) -> Callable[[]
     view = frame_view(engine.grid, max_side)
 
     def draw() -> Path:
-        write_png(path, draw_frame(view, trajectory_xy, particles, caption=caption))
+        rgb = draw_frame(view, trajectory_xy, particles, caption=caption)
+        write_png(path, rgb)
+        if video is not None:
+            video.add(rgb)
         return path
 
     return draw
@@ -76,6 +83,7 @@ def run_with_frames(
     max_side: int = 1024,
     progress: Callable[[int], None] | None = None,
     timings: dict[str, float] | None = None,
+    video: VideoStream | None = None,
 ) -> int:
     """``engine.run(max_scans)``, stopping at every multiple of ``every`` processed scans to
     write a frame (and at the very end of the run). Returns the scans processed once every
@@ -83,7 +91,8 @@ def run_with_frames(
     kept it waiting (``frames``) to ``timings``.
 
     A frame's map is taken at its scan; it is drawn and written on a thread while the
-    filter (compiled kernels that release the GIL) goes on, one frame at a time."""
+    filter (compiled kernels that release the GIL) goes on, one frame at a time, and
+    given to ``video`` in order."""
     target = (
         engine.n_scans if max_scans is None else min(engine.n_scans, engine.scans_done + max_scans)
     )
@@ -101,7 +110,7 @@ def run_with_frames(
             filter_s += drawn - began
             at_mark = frames_dir is not None and every > 0 and engine.scans_done % every == 0
             if frames_dir is not None and (at_mark or engine.done):
-                draw = engine_frame(engine, frames_dir, max_side)
+                draw = engine_frame(engine, frames_dir, max_side, video)
                 if drawing is not None:
                     drawing.result()
                 drawing = painter.submit(draw)
@@ -114,6 +123,15 @@ def run_with_frames(
         timings["engine"] = timings.get("engine", 0.0) + filter_s
         timings["frames"] = timings.get("frames", 0.0) + frames_s
     return processed
+
+
+def frames_ahead(engine: SlamEngine, every: int) -> int:
+    """How many frames ``run_with_frames`` writes from here to the end: one at every
+    multiple of ``every`` processed scans, and one at the end."""
+    left = engine.n_scans - engine.scans_done
+    if every <= 0 or left <= 0:
+        return 0
+    return engine.n_scans // every - engine.scans_done // every + (engine.n_scans % every > 0)
 
 
 def new_texture_builder(
@@ -167,6 +185,7 @@ def finish_run(
     odometry: Trajectory,
     frames_dir: Path | None,
     builder: TextureBuilder | None,
+    video: VideoStream | None = None,
 ) -> list[Path]:
     """Every artefact of a finished run in ``out_dir``: texture, video and preview, the
     Rerun recording when ``params.rerun``, then trajectories, map files and the summary
@@ -176,7 +195,8 @@ def finish_run(
     is encoded on a thread (ffmpeg in its own processes) while the files are written, so
     ``total`` counts that stretch once. The builder is let go once its texture is written:
     a caller keeping no reference to it frees the texture's tiles before the map pictures
-    are drawn."""
+    are drawn. ``video``: the video and preview already encoded while the frames were drawn
+    (closed), whose seconds are the ones it added to the frames' thread."""
     began = time.perf_counter()
     trajectory, grid, _ = result
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -184,9 +204,11 @@ def finish_run(
     timing = summary.setdefault("timings_s", {})
     frames = sorted(frames_dir.glob("frame_*.png")) if frames_dir is not None else []
     with ThreadPoolExecutor(max_workers=1) as pool:
-        video = None
-        if frames_dir is not None and params.video and frames:
-            video = pool.submit(_timed_video, frames_dir, out_dir, params.video_fps)
+        encoding = None
+        if video is not None:
+            encoding = pool.submit(lambda: (video.paths, video.seconds))
+        elif frames_dir is not None and params.video and frames:
+            encoding = pool.submit(_timed_video, frames_dir, out_dir, params.video_fps)
         paths, texture, texture_s = _texture_files(out_dir, builder, dataset, trajectory, summary)
         builder = None  # see the docstring: the texture's tiles can go
         if texture_s is not None:
@@ -195,7 +217,7 @@ def finish_run(
             summary["frames"] = {
                 "count": len(frames),
                 "every_scans": params.frame_every,
-                "video": ["slam.mp4", "preview.webp"] if video is not None else [],
+                "video": ["slam.mp4", "preview.webp"] if encoding is not None else [],
             }
         dead_reckoning = Trajectory(trajectory.t_ns.copy(), odometry.interpolate(trajectory.t_ns))
         rerun: list[Path] = []
@@ -211,7 +233,7 @@ def finish_run(
         files = write_run_data(out_dir, trajectory, dead_reckoning, grid, texture)
         timing["render"] = round(time.perf_counter() - began - rerun_s, 3)
         if frames_dir is not None:
-            video_paths, video_s = video.result() if video is not None else ([], 0.0)
+            video_paths, video_s = encoding.result() if encoding is not None else ([], 0.0)
             paths += video_paths
             timing["video"] = round(video_s, 3)
         if params.rerun:

@@ -3,18 +3,29 @@ from __future__ import annotations
 import subprocess
 from pathlib import Path
 
+import cv2
 import numpy as np
+import pytest
 
 from slam_core.artifacts import COLOURS
+from slam_core.config import RunParams
+from slam_core.engine import SlamEngine
+from slam_core.errors import SlamError
 from slam_core.frames import (
+    VideoStream,
     _ffmpeg,
     coarse_map,
+    preview_picks,
     render_frame,
     write_png,
     write_preview,
     write_video,
+    write_video_and_preview,
 )
 from slam_core.grid import TiledGrid
+from slam_core.io.dataset import open_dataset
+from slam_core.pipeline import prepare_inputs
+from slam_core.products import frames_ahead, run_with_frames
 
 
 def _grid_with_wall() -> TiledGrid:
@@ -94,3 +105,58 @@ def test_coarse_map_is_the_block_max_or_min_of_every_tile() -> None:
         assert np.array_equal(got, want)
         corner = np.array([grid.tx0 + cols.min(), grid.ty0 + rows.min()]) * 16 * 0.2
         assert np.allclose(origin, corner)
+
+
+def _frames(folder: Path, n: int) -> list[Path]:
+    grid = _grid_with_wall()
+    paths = []
+    for k in range(n):
+        p = folder / f"frame_{k:06d}.png"
+        write_png(p, render_frame(grid, np.array([[-5.0, 0.0], [-5.0 + k % 10, k / n]])))
+        paths.append(p)
+    return paths
+
+
+def test_video_streamed_or_from_files_gives_the_same_bytes(tmp_path: Path) -> None:
+    """One pass with both encoders side by side, and frames fed while drawn, against each
+    file made on its own; 65 frames, so the preview picks 60 of them."""
+    frames = _frames(tmp_path, 65)
+    alone = [
+        write_video(frames, tmp_path / "alone.mp4", fps=20),
+        write_preview(frames, tmp_path / "alone.webp"),
+    ]
+    both = write_video_and_preview(frames, tmp_path / "both.mp4", tmp_path / "both.webp", 20)
+    stream = VideoStream(tmp_path / "stream.mp4", tmp_path / "stream.webp", len(frames), 20)
+    for p in frames:
+        stream.add(cv2.imread(str(p))[:, :, ::-1])
+    streamed = stream.close()
+    assert len(preview_picks(65)) == 60
+    for made in (both, streamed):
+        assert [p.read_bytes() for p in made] == [p.read_bytes() for p in alone]
+
+
+def test_video_stream_counts_its_frames(tmp_path: Path) -> None:
+    frames = _frames(tmp_path, 3)
+    stream = VideoStream(tmp_path / "s.mp4", tmp_path / "s.webp", 4)
+    for p in frames:
+        stream.add(cv2.imread(str(p))[:, :, ::-1])
+    with pytest.raises(SlamError, match="3 frames of 4"):
+        stream.close()
+
+
+def test_frames_ahead_is_what_run_with_frames_writes(small_dataset: Path, tmp_path: Path) -> None:
+    """The schedule's count, for a whole run and for runs resumed at and between marks."""
+    dataset = open_dataset(small_dataset)
+    for every, chunks in ((50, [None]), (100, [150, 100, None]), (64, [64, 1, None])):
+        params = RunParams(particles=5, frame_every=every, texture={"enabled": False})
+        engine = SlamEngine(prepare_inputs(dataset, params), params)
+        folder = tmp_path / f"frames{every}"
+        for chunk in chunks:
+            ahead = frames_ahead(engine, every)
+            before = len(list(folder.glob("frame_*.png"))) if folder.is_dir() else 0
+            run_with_frames(engine, chunk, folder, every, 256)
+            assert len(list(folder.glob("frame_*.png"))) - before == ahead - frames_ahead(
+                engine, every
+            )
+        assert frames_ahead(engine, every) == 0
+        assert len(list(folder.glob("frame_*.png"))) == -(-engine.n_scans // every)

@@ -5,7 +5,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from slam_core.errors import GeometryError
+from slam_core.errors import DatasetError, GeometryError
+from slam_core.io import tum
 from slam_core.io.tum import read_tum, write_tum
 from slam_core.metrics import align_se2, relative_pose_error, trajectory_error
 from slam_core.trajectory import Trajectory
@@ -50,6 +51,45 @@ def test_tum_round_trip_is_exact_in_time(tmp_path: Path) -> None:
     assert np.allclose(np.cos(back.yaw - traj.yaw), 1.0)
     first = (tmp_path / "t.tum").read_text().split()[0]
     assert first == "1544582648.123456789"
+
+
+def _tum_text(rng: np.random.Generator, n: int) -> str:
+    """TUM lines with stamps of 0-9 decimals and values of every magnitude, some in
+    exponent form."""
+    whole = np.sort(rng.integers(0, 9_000_000_000, n)) + np.arange(n)
+    lines = []
+    for w in whole:
+        digits = int(rng.integers(0, 10))
+        stamp = f"{w}.{int(rng.integers(0, 10**digits)):0{digits}d}" if digits else f"{w}"
+        values = rng.normal(0, 10.0 ** rng.integers(-6, 9), 7)
+        cells = [f"{v:.17e}" if rng.random() < 0.3 else repr(float(v)) for v in values]
+        lines.append(" ".join([stamp, *cells]))
+    return "\n".join(lines) + "\n"
+
+
+def test_tum_bulk_reader_equals_the_line_reader(tmp_path: Path) -> None:
+    """The bulk path (pyarrow) gives the line reader's exact stamps and floats; any other
+    form (comments, commas, double spaces, exponent or signed stamps, 10 decimals, int64
+    overflow) is left to the line reader."""
+    rng = np.random.default_rng(7)
+    path = tmp_path / "t.tum"
+    for _ in range(5):
+        path.write_text(_tum_text(rng, 500))
+        bulk = tum._read_plain(path)
+        assert bulk is not None
+        lines = tum._read_lines(path)
+        assert np.array_equal(bulk[0], lines[0]) and np.array_equal(bulk[1], lines[1])
+    pose = "0 0 0 0 0 0 1"
+    for text in ["# t x y z qx qy qz qw\n1.5 " + pose, "1.5,0,0,0,0,0,0,1", "1.5  " + pose,
+                 "1e3 " + pose, "-1.5 " + pose, "1.1234567891 " + pose, "9999999999 " + pose,
+                 "1.5 " + pose + " ", "1.5 0 0 0 0 0 0", ""]:  # fmt: skip
+        path.write_text(text + "\n")
+        assert tum._read_plain(path) is None, text
+    path.write_text("# header\n\n1.5 " + pose + "\n2 " + pose + "\n")
+    assert read_tum(path).t_ns.tolist() == [1_500_000_000, 2_000_000_000]
+    path.write_text("2 " + pose + "\n1 " + pose + "\n")
+    with pytest.raises(DatasetError, match="1000000000 ns does not increase"):
+        read_tum(path)
 
 
 # --- relative pose error ------------------------------------------------------------
