@@ -7,7 +7,8 @@ For each variant of the texture settings, the stage runs over the drive's pairs 
 ``--stride``-th) along the SLAM trajectory (``--trajectory``, else the engine is run once
 with the default parameters), and prints seconds per pair, the colour error and coverage
 against the generator's truth, and the matcher alone on the same pairs: the same SGBM call
-on the same rectified rows, timed right after the stage's pair so both see the same load.
+on the same rectified rows, timed right after the stage's pairs (``--block`` at a time, as
+a worker's part runs them: 1 gives the stage no read-ahead) so both see the same load.
 """
 
 from __future__ import annotations
@@ -59,7 +60,7 @@ def matcher_alone(builder: TextureBuilder, view: RoadView, index: int) -> float:
 
 
 def run_variant(
-    drive: Path, trajectory: Trajectory, overrides: dict[str, Any], stride: int
+    drive: Path, trajectory: Trajectory, overrides: dict[str, Any], stride: int, block: int
 ) -> dict[str, Any]:
     dataset = open_dataset(drive)
     params = TextureParams.model_validate({**overrides, "image_stride": stride})
@@ -72,9 +73,11 @@ def run_variant(
     builder = TextureBuilder(pairs, rig, trajectory, params)
     builder.rectify = view.rectified
     matcher_s = 0.0
-    for i in range(builder.total):
-        builder.run(1)
-        matcher_s += matcher_alone(builder, view, i)
+    # The stage runs ``block`` pairs at a time as a worker's part does (the next pair is
+    # read while one is matched), then the matcher alone on the same pairs.
+    for first in range(0, builder.total, block):
+        builder.run(block)
+        matcher_s += sum(matcher_alone(builder, view, i) for i in range(first, builder.done))
     metrics = texture_metrics(builder.texture, dataset.root, trajectory.xy) or {}
     n = builder.processed
     return {
@@ -104,6 +107,9 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=3)
     parser.add_argument("--trajectory", type=Path, help="TUM trajectory to place the pairs")
     parser.add_argument("--stride", type=int, default=1, help="use every n-th pair")
+    parser.add_argument(
+        "--block", type=int, default=10, help="pairs per stage call (1: no read-ahead)"
+    )
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--out", type=Path, default=Path("/tmp/bench-texture-drive"))
     args = parser.parse_args()
@@ -115,11 +121,14 @@ def main() -> None:
         if not (drive / "ground_truth.tum").is_file():
             generate_drive(drive, args.duration, args.seed, config=SynthConfig(stereo_images=True))
     trajectory = read_tum(args.trajectory) if args.trajectory else slam_trajectory(drive)
-    print(f"drive {drive}, every {args.stride}. pair, threads {cv2.getNumThreads()}")
+    print(
+        f"drive {drive}, every {args.stride}. pair, {args.block} pairs per stage call, "
+        f"threads {cv2.getNumThreads()}"
+    )
     header = "variant        rows     disp    stage s/pair  matcher s/pair  ratio  colour  cover"
     print(header)
     for name in args.variants:
-        r = run_variant(drive, trajectory, VARIANTS[name], args.stride)
+        r = run_variant(drive, trajectory, VARIANTS[name], args.stride, args.block)
         print(
             f"{name:14s} {r['rows']:8s} {r['disparities']:7s} {r['stage_s_per_pair']:12.4f}  "
             f"{r['matcher_s_per_pair']:14.4f}  {r['ratio']:5.2f}  {r['colour_mae']:6.2f}  "

@@ -262,10 +262,11 @@ class RoadView:
             mode=SGBM_MODES[p.mode],
         )
 
-    def match(
+    def prepare(
         self, left_raw: np.ndarray, right_raw: np.ndarray, rig: StereoRig
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """(h, w, 3) uint8 BGR of the left grid and its (h, w) int16 disparity (1/16 px)."""
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What the matcher takes from a raw pair: (h, w, 3) uint8 BGR of the left grid and
+        the (h, w) grey grids of both images (demosaiced, rectified, scaled)."""
         if left_raw.ndim != 2 or right_raw.ndim != 2:
             raise GeometryError(f"Bayer images have one channel: {left_raw.shape}")
         left = cv2.cvtColor(left_raw, cv2.COLOR_BAYER_BG2BGR)
@@ -284,7 +285,14 @@ class RoadView:
             size = (self.rays.shape[2], self.rays.shape[1])
             left = cv2.resize(left, size, interpolation=cv2.INTER_AREA)
             grays = [cv2.resize(g, size, interpolation=cv2.INTER_AREA) for g in grays]
-        return left, self.matcher().compute(grays[0], grays[1])
+        return left, grays[0], grays[1]
+
+    def match(
+        self, left_raw: np.ndarray, right_raw: np.ndarray, rig: StereoRig
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(h, w, 3) uint8 BGR of the left grid and its (h, w) int16 disparity (1/16 px)."""
+        left, gray_left, gray_right = self.prepare(left_raw, right_raw, rig)
+        return left, self.matcher().compute(gray_left, gray_right)
 
     def road_points(self, disp16: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Flat grid indices of the pixels whose point is road (in both bands) and their

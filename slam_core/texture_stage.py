@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +22,7 @@ from slam_core.calibration import Calibration
 from slam_core.errors import DatasetError, SlamError
 from slam_core.io.truth_texture import TRUTH_TEXTURE_META, read_truth_texture
 from slam_core.texture import (
+    CellWindow,
     RoadView,
     StereoRig,
     TextureMap,
@@ -55,12 +56,19 @@ def read_raw(path: Path) -> np.ndarray:
     return raw
 
 
-def _read_pair(pair: tuple[int, Path, Path]) -> tuple[np.ndarray, np.ndarray] | DatasetError:
-    """Both raw images of a pair, or the error naming the bad one."""
+# A pair ready for its matcher: left BGR grid and both grey grids (RoadView.prepare).
+Prepared = tuple[np.ndarray, np.ndarray, np.ndarray]
+
+
+def _prepare_pair(
+    view: RoadView, rig: StereoRig, pair: tuple[int, Path, Path]
+) -> Prepared | DatasetError:
+    """A pair read and made ready for the matcher, or the error naming the bad image."""
     try:
-        return read_raw(pair[1]), read_raw(pair[2])
+        left, right = read_raw(pair[1]), read_raw(pair[2])
     except DatasetError as exc:
         return exc
+    return view.prepare(left, right, rig)
 
 
 class TextureBuilder:
@@ -127,39 +135,57 @@ class TextureBuilder:
     def run(
         self, max_pairs: int | None = None, progress: Callable[[int], None] | None = None
     ) -> int:
+        """Process the next ``max_pairs`` pairs (None: all left); returns how many.
+
+        Three steps overlap, each on its own thread, as OpenCV and the compiled kernel
+        release the GIL: the next pair is read and made ready (PNG decoding, demosaicing,
+        rectification: most of what the stage adds to its matcher) while this one is
+        matched, and the one before is placed into texture cells. Windows are added to the
+        texture in pair order."""
         end = self.total if max_pairs is None else min(self.total, self.done + max_pairs)
         start = self.done
         view = self.view()
         todo = self.pairs[start:end]
-        # The next pair's PNGs decode on a thread (OpenCV releases the GIL) while this pair
-        # is matched: the decoding is most of what the stage adds to its matcher.
-        with ThreadPoolExecutor(max_workers=1) as reader:
-            ahead = reader.submit(_read_pair, todo[0]) if todo else None
+        with ThreadPoolExecutor(1) as reader, ThreadPoolExecutor(1) as placer:
+            ahead = reader.submit(_prepare_pair, view, self.rig, todo[0]) if todo else None
+            placing: Future[CellWindow] | None = None
             for k, (t_ns, _, _) in enumerate(todo):
                 began = time.perf_counter()
                 assert ahead is not None
                 pair = ahead.result()
-                ahead = reader.submit(_read_pair, todo[k + 1]) if k + 1 < len(todo) else None
+                if k + 1 < len(todo):
+                    ahead = reader.submit(_prepare_pair, view, self.rig, todo[k + 1])
+                previous, placing = placing, None
                 if isinstance(pair, DatasetError):  # one bad image must not sink the run
                     self.skipped.append(str(pair))
-                else:
-                    self._add_pair(view, pair[0], pair[1], t_ns)
-                self.done += 1
-                self.processed += 1
+                elif not view.empty:
+                    disp16 = view.matcher().compute(pair[1], pair[2])
+                    placing = placer.submit(self._window, view, pair[0], disp16, t_ns)
+                if k > 0:
+                    self._finish_pair(previous, progress)
                 self.seconds += time.perf_counter() - began
-                if progress is not None:
-                    progress(1)
+            began = time.perf_counter()
+            if todo:
+                self._finish_pair(placing, progress)
+            self.seconds += time.perf_counter() - began
         return end - start
 
-    def _add_pair(self, view: RoadView, left: np.ndarray, right: np.ndarray, t_ns: int) -> None:
-        if view.empty:
-            return
-        bgr, disp16 = view.match(left, right, self.rig)
+    def _window(self, view: RoadView, bgr: np.ndarray, disp16: np.ndarray, t_ns: int) -> CellWindow:
         pose = self.trajectory.interpolate(np.array([t_ns], dtype=np.int64))[0]
-        window = view.cell_window(disp16, bgr, pose)
-        if window.counts.size:
+        return view.cell_window(disp16, bgr, pose)
+
+    def _finish_pair(
+        self, placing: Future[CellWindow] | None, progress: Callable[[int], None] | None
+    ) -> None:
+        """Add a pair's window (None: the pair was skipped or sees no road) and count it."""
+        window = placing.result() if placing is not None else None
+        if window is not None and window.counts.size:
             self.texture.add_window(window)
             self.points += window.points
+        self.done += 1
+        self.processed += 1
+        if progress is not None:
+            progress(1)
 
     def merge(self, part: TextureBuilder) -> None:
         """Add a part's texture and counters (parts are merged in their order)."""
