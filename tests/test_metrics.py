@@ -54,23 +54,23 @@ def test_tum_round_trip_is_exact_in_time(tmp_path: Path) -> None:
 
 
 def _tum_text(rng: np.random.Generator, n: int) -> str:
-    """TUM lines with stamps of 0-9 decimals and values of every magnitude, some in
-    exponent form."""
+    """TUM lines with stamps of 0-9 decimals and fixed-point values of every magnitude
+    and 0-17 decimals."""
     whole = np.sort(rng.integers(0, 9_000_000_000, n)) + np.arange(n)
     lines = []
     for w in whole:
         digits = int(rng.integers(0, 10))
         stamp = f"{w}.{int(rng.integers(0, 10**digits)):0{digits}d}" if digits else f"{w}"
         values = rng.normal(0, 10.0 ** rng.integers(-6, 9), 7)
-        cells = [f"{v:.17e}" if rng.random() < 0.3 else repr(float(v)) for v in values]
+        cells = [f"{v:.{int(rng.integers(0, 18))}f}" for v in values]
         lines.append(" ".join([stamp, *cells]))
     return "\n".join(lines) + "\n"
 
 
 def test_tum_bulk_reader_equals_the_line_reader(tmp_path: Path) -> None:
     """The bulk path (pyarrow) gives the line reader's exact stamps and floats; any other
-    form (comments, commas, double spaces, exponent or signed stamps, 10 decimals, int64
-    overflow) is left to the line reader."""
+    form (comments, commas, double spaces, exponents, signed stamps, 10 decimals, int64
+    overflow, nan) is left to the line reader."""
     rng = np.random.default_rng(7)
     path = tmp_path / "t.tum"
     for _ in range(5):
@@ -82,7 +82,8 @@ def test_tum_bulk_reader_equals_the_line_reader(tmp_path: Path) -> None:
     pose = "0 0 0 0 0 0 1"
     for text in ["# t x y z qx qy qz qw\n1.5 " + pose, "1.5,0,0,0,0,0,0,1", "1.5  " + pose,
                  "1e3 " + pose, "-1.5 " + pose, "1.1234567891 " + pose, "9999999999 " + pose,
-                 "1.5 " + pose + " ", "1.5 0 0 0 0 0 0", ""]:  # fmt: skip
+                 "1.5 " + pose + " ", "1.5 0 0 0 0 0 0", "", "1.5 1e-5 0 0 0 0 0 1",
+                 "1.5 nan 0 0 0 0 0 1", "+1.5 " + pose]:  # fmt: skip
         path.write_text(text + "\n")
         assert tum._read_plain(path) is None, text
     path.write_text("# header\n\n1.5 " + pose + "\n2 " + pose + "\n")

@@ -123,8 +123,25 @@ def read_csv_columns(
         if column.null_count:
             row = int(np.flatnonzero(column.is_null().to_numpy(zero_copy_only=False))[0])
             raise DatasetError("empty cell", file=path, line=row + 1, field=f"column {i}")
-        columns.append(column.to_numpy())
+        columns.append(numeric_numpy(column))
     return columns, n_columns
+
+
+_NUMPY_TYPES = {pa.int64(): np.int64, pa.float32(): np.float32, pa.float64(): np.float64}
+
+
+def numeric_numpy(column: pa.ChunkedArray) -> np.ndarray:
+    """A numeric column without nulls as one new numpy array, read from its buffers:
+    pyarrow's own ``to_numpy`` imports pandas on first use (over a second of a run's
+    start-up, for nothing pandas does)."""
+    dtype = np.dtype(_NUMPY_TYPES[column.type])
+    parts = [
+        np.frombuffer(
+            chunk.buffers()[1], dtype, count=len(chunk), offset=chunk.offset * dtype.itemsize
+        )
+        for chunk in column.chunks
+    ]
+    return np.concatenate(parts) if parts else np.empty(0, dtype)
 
 
 def check_finite(values: np.ndarray, path: Path, first_column: int = 1) -> None:

@@ -10,10 +10,10 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 import pyarrow.csv as pacsv
 
 from slam_core.errors import DatasetError
+from slam_core.io.sensors import numeric_numpy
 from slam_core.trajectory import Trajectory
 
 
@@ -52,42 +52,43 @@ def write_tum(path: Path, trajectory: Trajectory, z: np.ndarray | None = None) -
     path.write_text("".join(lines))
 
 
-# The form ``write_tum`` and most tools write: unsigned decimal seconds with at most 9
-# decimals and 7 numbers, one space apart. Anything else goes through the line reader.
-_PLAIN_STAMP = r"^[0-9]{1,10}(\.[0-9]{1,9})?$"
-_MAX_WHOLE_SECONDS = (2**63 - 1) // 1_000_000_000 - 1
+# The form ``write_tum`` writes: fixed-point numbers (no exponents, signs other than
+# minus, comments or commas), one space apart. Anything else goes to the line reader.
+_PLAIN_BYTES = b"0123456789.- \r\n"
+# Stamps as exact decimals of 9 places: their 128-bit unscaled integers are nanoseconds.
+_STAMP_TYPE = pa.decimal128(19, 9)
 
 
 def _read_plain(path: Path) -> tuple[np.ndarray, np.ndarray] | None:
     """(N,) int64 ns stamps and (N, 7) values of a file in the plain form, parsed in bulk
     (pyarrow); None when the file is in any other form, so the line reader decides."""
+    data = path.read_bytes()
+    if not data or data.translate(None, _PLAIN_BYTES):
+        return None
     names = [f"c{i}" for i in range(8)]
-    types = {name: pa.float64() for name in names[1:]} | {"c0": pa.string()}
+    types = {name: pa.float64() for name in names[1:]} | {"c0": _STAMP_TYPE}
     try:
         table = pacsv.read_csv(
-            path,
+            pa.BufferReader(data),
             read_options=pacsv.ReadOptions(column_names=names),
             parse_options=pacsv.ParseOptions(delimiter=" "),
             convert_options=pacsv.ConvertOptions(column_types=types, null_values=[""]),
         )
-    except (pa.ArrowInvalid, pa.ArrowTypeError):
+    except (pa.ArrowInvalid, pa.ArrowTypeError):  # e.g. a stamp with 10 decimals
         return None
     if table.num_rows == 0 or any(column.null_count for column in table.columns):
         return None
-    text = table.column("c0")
-    if not pc.all(pc.match_substring_regex(text, _PLAIN_STAMP)).as_py():
+    words = np.concatenate(
+        [
+            np.frombuffer(c.buffers()[1], np.int64, count=2 * len(c), offset=16 * c.offset)
+            for c in table.column("c0").chunks
+        ]
+    ).reshape(-1, 2)
+    low, high = words[:, 0], words[:, 1]  # little-endian halves of the 128-bit integers
+    if np.any(high != 0) or np.any(low < 0):  # negative, or past int64 nanoseconds
         return None
-    # "12" has no fraction: read as "12.0", so every stamp splits in two.
-    whole_only = pc.binary_join_element_wise(text, "0", ".")
-    dotted = pc.if_else(pc.match_substring(text, "."), text, whole_only)
-    parts = pc.split_pattern(dotted, ".", max_splits=1)
-    whole = pc.list_element(parts, 0).cast(pa.int64()).to_numpy()
-    if whole.max() > _MAX_WHOLE_SECONDS:
-        return None
-    fraction = pc.utf8_rpad(pc.list_element(parts, 1), 9, padding="0")
-    nanos = fraction.cast(pa.int64()).to_numpy()
-    values = np.column_stack([table.column(n).to_numpy() for n in names[1:]])
-    return whole * 1_000_000_000 + nanos, values
+    values = np.column_stack([numeric_numpy(table.column(n)) for n in names[1:]])
+    return low.copy(), values
 
 
 def _read_lines(path: Path) -> tuple[np.ndarray, np.ndarray]:
