@@ -44,8 +44,9 @@ def write_trajectory_csv(path: Path, traj: Trajectory) -> Path:
     """``ns,x,y,yaw`` with a header, stamps as exact integers, metres and radians."""
     with path.open("w") as fh:
         fh.write("ns,x,y,yaw\n")
-        for t, (x, y, yaw) in zip(traj.t_ns, traj.poses, strict=True):
-            fh.write(f"{int(t)},{x:.6f},{y:.6f},{yaw:.9f}\n")
+        # Lists: Python numbers format about twice as fast as numpy scalars, the same text.
+        for t, (x, y, yaw) in zip(traj.t_ns.tolist(), traj.poses.tolist(), strict=True):
+            fh.write(f"{t},{x:.6f},{y:.6f},{yaw:.9f}\n")
     return path
 
 

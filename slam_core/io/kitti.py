@@ -26,5 +26,7 @@ def kitti_matrices(poses: np.ndarray) -> np.ndarray:
 def write_kitti(path: Path, trajectory: Trajectory) -> Path:
     """Write ``trajectory`` as KITTI poses (12 numbers per line, 9 significant digits)."""
     rows = kitti_matrices(trajectory.poses).reshape(len(trajectory), 12)
-    path.write_text("".join(" ".join(f"{v:.9g}" for v in row) + "\n" for row in rows))
+    # Python floats format about twice as fast as numpy scalars, to the same text.
+    line = " ".join(["%.9g"] * 12) + "\n"
+    path.write_text("".join(line % tuple(row) for row in rows.tolist()))
     return path

@@ -19,7 +19,8 @@ from slam_core.trajectory import Trajectory
 
 def ns_to_seconds_text(t_ns: np.ndarray) -> list[str]:
     """Exact ``seconds.nanoseconds`` strings of int64 stamps."""
-    return [f"{int(t) // 1_000_000_000}.{int(t) % 1_000_000_000:09d}" for t in t_ns]
+    stamps = np.asarray(t_ns, dtype=np.int64).tolist()
+    return [f"{t // 1_000_000_000}.{t % 1_000_000_000:09d}" for t in stamps]
 
 
 def seconds_text_to_ns(text: str) -> int:
@@ -37,16 +38,12 @@ def write_tum(path: Path, trajectory: Trajectory, z: np.ndarray | None = None) -
     half = trajectory.yaw / 2.0
     zs = np.zeros(len(trajectory)) if z is None else z
     stamps = ns_to_seconds_text(trajectory.t_ns)
+    # Columns as lists: Python floats format about twice as fast as numpy scalars, the same.
+    columns = (trajectory.poses[:, 0], trajectory.poses[:, 1], zs, np.sin(half), np.cos(half))
     lines = [
         f"{s} {x:.6f} {y:.6f} {zz:.6f} 0 0 {qz:.9f} {qw:.9f}\n"
         for s, x, y, zz, qz, qw in zip(
-            stamps,
-            trajectory.poses[:, 0],
-            trajectory.poses[:, 1],
-            zs,
-            np.sin(half),
-            np.cos(half),
-            strict=True,
+            stamps, *(np.asarray(c).tolist() for c in columns), strict=True
         )
     ]
     path.write_text("".join(lines))
