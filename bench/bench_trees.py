@@ -1,0 +1,97 @@
+"""Two or more code trees on the same drives, end to end, alternating, in one run.
+
+    .venv/bin/python bench/bench_trees.py --tree main=/tmp/main-copy --tree new=. \\
+        --drive /tmp/slam_bench/drive_A --drive /tmp/slam_bench/drive_B --reps 2 \\
+        --reference-seconds 60 --json-out /tmp/trees.json
+
+Each run is ``run_slam`` with default parameters in a fresh process whose working
+directory and ``PYTHONPATH`` are the tree (``bench_search.CHILD``: wall time, the filter's
+time, the stage timings of ``summary.json``, a hash of the trajectory and the map). The
+trees take turns in a rotating order, so a change of load hits each alike; the load
+average is printed beside each run. A tree's first run compiles its numba kernels (the
+cache lives beside the sources): warm each tree once before timing it. With
+``--reference-seconds`` the paper's method in plain numpy (``paper_reference.py``) is
+timed last on the first seconds of the first drive, as the ratio anchor.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+from bench_search import CHILD
+from paper_reference import PaperSettings, run_paper_method
+
+
+def run_tree(tree: Path, drive: Path) -> dict[str, Any]:
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    proc = subprocess.run(
+        [sys.executable, "-c", CHILD, str(drive), json.dumps({})],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tree,
+        check=False,
+    )
+    if proc.returncode != 0:
+        raise SystemExit(f"{tree} on {drive} failed:\n{proc.stderr[-3000:]}")
+    return dict(json.loads(proc.stdout.strip().splitlines()[-1]))
+
+
+def load() -> str:
+    return Path("/proc/loadavg").read_text().split()[0]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--tree", action="append", required=True, help="NAME=DIR")
+    parser.add_argument("--drive", type=Path, action="append", required=True)
+    parser.add_argument("--reps", type=int, default=2)
+    parser.add_argument("--reference-seconds", type=float, default=0.0)
+    parser.add_argument("--json-out", type=Path)
+    args = parser.parse_args(argv)
+    trees = [(n, Path(d).resolve()) for n, d in (t.split("=", 1) for t in args.tree)]
+    rows: list[dict[str, Any]] = []
+    for rep in range(args.reps):
+        for i, drive in enumerate(args.drive):
+            k = (rep + i) % len(trees)
+            for name, tree in trees[k:] + trees[:k]:
+                before = load()
+                r = {"tree": name, "drive": drive.name, "rep": rep, "load": before}
+                r.update(run_tree(tree, drive))
+                rows.append(r)
+                parts = ", ".join(f"{key} {v:.2f}" for key, v in r["timings"].items())
+                print(
+                    f"{drive.name} rep {rep} {name} load {before}: wall {r['wall_s']:.2f} s "
+                    f"({r['scans'] / r['wall_s']:.0f} scans/s), filter {r['engine_s']:.2f} s "
+                    f"({r['scans'] / r['engine_s']:.0f} scans/s), not filter "
+                    f"{r['wall_s'] - r['engine_s']:.2f} s: {parts}; sha {r['sha256']}",
+                    flush=True,
+                )
+    if args.reference_seconds > 0:
+        sys.path.insert(0, str(trees[0][1]))
+        # Imported here, from the first tree: the reference reads the drive as that tree does.
+        from slam_core.io.dataset import open_dataset
+
+        before = load()
+        ref = run_paper_method(open_dataset(args.drive[0]), args.reference_seconds, PaperSettings())
+        rows.append({"reference": ref, "load": before})
+        anchor = ref["particle_scans_per_second"]
+        print(f"paper method (load {before}): {anchor:.0f} particle-scans/s", flush=True)
+        for r in rows[:-1]:
+            e2e = r["scans"] * r["particles"] / r["wall_s"] / anchor
+            filt = r["scans"] * r["particles"] / r["engine_s"] / anchor
+            print(f"  {r['drive']} rep {r['rep']} {r['tree']}: {e2e:.0f}x end to end, "
+                  f"{filt:.0f}x filter")  # fmt: skip
+    if args.json_out:
+        args.json_out.write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
