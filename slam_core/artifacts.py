@@ -44,8 +44,9 @@ def write_trajectory_csv(path: Path, traj: Trajectory) -> Path:
     """``ns,x,y,yaw`` with a header, stamps as exact integers, metres and radians."""
     with path.open("w") as fh:
         fh.write("ns,x,y,yaw\n")
-        for t, (x, y, yaw) in zip(traj.t_ns, traj.poses, strict=True):
-            fh.write(f"{int(t)},{x:.6f},{y:.6f},{yaw:.9f}\n")
+        # Lists: Python numbers format about twice as fast as numpy scalars, the same text.
+        for t, (x, y, yaw) in zip(traj.t_ns.tolist(), traj.poses.tolist(), strict=True):
+            fh.write(f"{t},{x:.6f},{y:.6f},{yaw:.9f}\n")
     return path
 
 
@@ -225,6 +226,18 @@ def write_run_files(
 ) -> list[Path]:
     """The trajectories (TUM, CSV, KITTI), the map files (``write_map``) and summary.json;
     returns the paths written."""
+    written = write_run_data(out_dir, trajectory, dead_reckoning, grid, texture)
+    return [*written, write_summary(out_dir, summary)]
+
+
+def write_run_data(
+    out_dir: Path,
+    trajectory: Trajectory,
+    dead_reckoning: Trajectory,
+    grid: TiledGrid,
+    texture: TextureImage | None = None,
+) -> list[Path]:
+    """:func:`write_run_files` without the summary (whose timings may wait for these)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
     tum = out_dir / "trajectory.tum"
@@ -237,10 +250,13 @@ def write_run_files(
     written.append(dr)
     paths = {"path": trajectory.xy, "dead_reckoning": dead_reckoning.xy}
     written += write_map(out_dir, grid, paths, texture)
+    return written
+
+
+def write_summary(out_dir: Path, summary: dict[str, Any]) -> Path:
     js = out_dir / "summary.json"
     js.write_text(json.dumps(summary, indent=2, default=_json_default))
-    written.append(js)
-    return written
+    return js
 
 
 def _json_default(obj: object) -> object:
