@@ -7,7 +7,9 @@ keyframes (``keyframes``: every ``keyframe_distance`` m, ``keyframe_yaw`` rad or
 
 1. chains them with sequential edges: the filter's step (at laser-log scale refined by
    matching each keyframe's scan to the one before, ``seq_refine``) and the odometry's
-   step, each with its covariance;
+   step, each with its covariance; for a car with a good gyro (``GOOD_GYRO``) the
+   odometry alone, calibrated first (distance scale and gyro bias fitted to the filter's
+   keyframes, ``slam_core.posegraph_odometry``) and with tight steps;
 2. proposes loop candidates from the pose uncertainty: the relative uncertainty of two
    keyframes is that of a random walk in position (and in heading, bounded: the filter's
    map holds its heading) along the travelled path between them (``chain_sigma``), or,
@@ -33,7 +35,8 @@ keyframes (``keyframes``: every ``keyframe_distance`` m, ``keyframe_yaw`` rad or
    DCS kernel annealed from ``dcs_anneal`` to ``dcs_phi``) and repeats from 2 for a few
    ``rounds``: after a solve, candidates that were out of reach come within it;
 6. moves the result rigidly onto the filter's poses (``anchored``): the graph holds only
-   its first node, the filter's map held the frame over the whole drive.
+   its first node, the filter's map held the frame over the whole drive (not with the
+   calibrated chain, whose tight heading holds the frame from its first node).
 
 Poses (K, 3) [x, y, yaw] world, m and rad; scan points (P, 2) vehicle frame, m.
 Deterministic: no randomness; ties are broken by index.
@@ -50,6 +53,7 @@ import numpy as np
 
 from slam_core import posegraph as pg
 from slam_core import se2
+from slam_core.errors import GeometryError
 from slam_core.likelihood import FieldWindow
 from slam_core.posegraph_match import (
     KeyframeScans,
@@ -63,6 +67,7 @@ from slam_core.posegraph_match import (
     match,
     match_covariance,
 )
+from slam_core.posegraph_odometry import calibrated_odometry, odometry_calibration
 
 CHI2_3DOF_999 = 16.27  # 99.9 % quantile of chi2 with 3 degrees of freedom
 
@@ -93,6 +98,13 @@ class BackendParams:
     odo_frac: float = 0.03  # ... plus this fraction of the step length
     odo_sigma_yaw_deg: float = 2.0
     odo_yaw_frac: float = 0.05  # ... plus this fraction of the turn
+    # Calibrate the odometry before it is chained: its distance scale (the wheels'
+    # diameter error) and heading-rate bias (the gyro's) fitted to the filter's keyframes
+    # (slam_core.posegraph_odometry). Calibrated, a good gyro's odometry is nearly exact
+    # from keyframe to keyframe, so its edges can be tight (``GOOD_GYRO``).
+    odo_calibrate: bool = False
+    calibration_chord: float = 20.0  # m of path: the chords the scale is fitted over
+    seq_edges: bool = True  # chain the filter's steps (without: odometry and loops only)
     # --- uncertainty along the chain (gating) ------------------------------------------
     chain_q_xy: float = 0.05**2  # m^2 per metre of path
     chain_q_yaw: float = math.radians(0.05) ** 2  # rad^2 per metre of path ...
@@ -134,6 +146,7 @@ class BackendParams:
     dcs_phi: float = 5.0
     dcs_anneal: tuple[float, ...] = (1e4, 1e3, 1e2)
     rounds: int = 3
+    anchor: bool = True  # move the result rigidly onto the filter's path (``anchored``)
     anchor_decay: float = np.inf  # m of path: weight of a pose in the anchoring, 1 / (1 + s / this)
     map_model: MapModel = field(default_factory=MapModel)
 
@@ -174,6 +187,22 @@ class BackendParams:
                 search_yaw_deg=10.0,
             )
         return replace(base, **{**scaled, **overrides})  # type: ignore[arg-type]
+
+
+# A car whose gyro holds its heading (the run's heading prior is on: the car profile's
+# good-gyro settings): the odometry, calibrated, is the chain, with tight steps (a few mm
+# and 0.01 deg per keyframe, against the filter's 2-3 cm and 0.3 deg), and the graph keeps
+# its own frame (its first node, where the odometry starts) rather than the filter's.
+# bench/RESULTS.md, session 5.
+GOOD_GYRO: dict[str, object] = {
+    "odo_calibrate": True,
+    "seq_edges": False,
+    "odo_sigma_xy": 0.003,
+    "odo_frac": 0.005,
+    "odo_sigma_yaw_deg": 0.01,
+    "odo_yaw_frac": 0.001,
+    "anchor": False,
+}
 
 
 # --- keyframes --------------------------------------------------------------------------
@@ -293,7 +322,8 @@ def sequential_edges(
     if p.seq_refine:
         _refine_steps(scans, p, odometry, z, info)
     edges = pg.Edges()
-    edges.extend(np.arange(n - 1), np.arange(1, n), z, info, pg.SEQUENTIAL)
+    if p.seq_edges or odometry is None:
+        edges.extend(np.arange(n - 1), np.arange(1, n), z, info, pg.SEQUENTIAL)
     if odometry is not None:
         zo = se2.between(odometry[:-1], odometry[1:])
         sxy = p.odo_sigma_xy + p.odo_frac * np.hypot(zo[:, 0], zo[:, 1])
@@ -542,24 +572,37 @@ def consistent_set(
 
 @dataclass
 class BackendResult:
-    """Corrected (K, 3) keyframe poses, the graph, and what loop detection did."""
+    """Corrected (K, 3) keyframe poses, the graph, what loop detection did, and the
+    odometry's calibration."""
 
     poses: np.ndarray
     edges: pg.Edges
     loops: list[Loop]
     stats: LoopStats
     n_active: int
+    # (distance scale, heading-rate bias rad/s) the odometry was calibrated with
+    calibration: tuple[float, float] | None = None
 
 
 def optimise_keyframes(
-    scans: KeyframeScans, params: BackendParams, odometry: np.ndarray | None = None
+    scans: KeyframeScans,
+    params: BackendParams,
+    odometry: np.ndarray | None = None,
+    t_s: np.ndarray | None = None,
 ) -> BackendResult:
     """Correct the keyframes' poses (K, 3) by loop closure (see the module docstring);
-    ``odometry`` (K, 3): dead reckoning at the keyframes (adds odometry edges)."""
+    ``odometry`` (K, 3): dead reckoning at the keyframes (adds odometry edges), calibrated
+    first with ``odo_calibrate`` (needs the keyframes' stamps ``t_s`` (K,) s)."""
     p = params
     poses, points = scans.poses, scans.points
     x = np.asarray(poses, dtype=np.float64).copy()
     dist = travelled(x)  # path is measured on the filter's poses, fixed over rounds
+    calibration = None
+    if odometry is not None and p.odo_calibrate:
+        if t_s is None:
+            raise GeometryError("odometry calibration needs the keyframes' stamps")
+        calibration = odometry_calibration(odometry, x, t_s, p.calibration_chord)
+        odometry = calibrated_odometry(odometry, t_s, *calibration)
     base = sequential_edges(scans.at(x), p, odometry)
     stats = LoopStats()
     loops: list[Loop] = []
@@ -585,12 +628,16 @@ def optimise_keyframes(
         for phi in (*p.dcs_anneal, p.dcs_phi):
             x = pg.solve(x, edges, phi)
     stats.accepted = len(loops)
-    if loops:
+    if calibration is not None and not loops:
+        # no loop was solved: the calibrated chain alone
+        edges = base
+        x = pg.solve(x, edges, p.dcs_phi)
+    if loops and p.anchor:
         weights = 1.0 / (1.0 + dist / p.anchor_decay)
         x = anchored(x, np.asarray(poses, dtype=np.float64), weights)
     w = pg.edge_weights(x, edges, p.dcs_phi)
     n_active = int((w[edges.robust] > 0.5).sum())
-    return BackendResult(x, edges, loops, stats, n_active)
+    return BackendResult(x, edges, loops, stats, n_active, calibration)
 
 
 def anchored(corrected: np.ndarray, reference: np.ndarray, weights: np.ndarray) -> np.ndarray:

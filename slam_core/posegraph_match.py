@@ -25,11 +25,13 @@ from slam_core.se2 import compose
 
 @dataclass(frozen=True)
 class MapModel:
-    """Log-odds of the submaps (as the run's map: ``RunParams.log_odds_*``)."""
+    """Log-odds of the submaps and incidence-aware misses (as the run's map:
+    ``RunParams.log_odds_*``, ``RunParams.free_stop`` m, 0: off)."""
 
     log_odds_hit: float = float(np.log(4.0))
     log_odds_free: float = float(np.log(4.0))
     log_odds_clamp: float = 100.0
+    free_stop: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -125,6 +127,7 @@ def build_grid(
             m.log_odds_hit,
             m.log_odds_free,
             m.log_odds_clamp,
+            m.free_stop,
         )
     return grid
 

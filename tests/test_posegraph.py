@@ -245,3 +245,64 @@ def test_aces_backend_improves_a_drifted_trajectory() -> None:
     result = pl.optimise_keyframes(pm.KeyframeScans(drifted, points, tr[:2]), p, odometry=drifted)
     assert result.stats.accepted > 0
     assert _rmse(result.poses, ref) < 0.5 * _rmse(drifted, ref)
+
+
+# --- the calibrated odometry (a car with a good gyro) -----------------------------------
+def _odometry_of(truth: np.ndarray, scale: float, bias: float, dt: float) -> np.ndarray:
+    """Dead reckoning of ``truth`` (N, 3) with every distance times ``scale`` and a gyro
+    bias of ``bias`` rad/s over steps of ``dt`` s."""
+    steps = se2.between(truth[:-1], truth[1:])
+    out = [truth[0]]
+    for z in steps:
+        out.append(se2.compose(out[-1], np.array([scale * z[0], scale * z[1], z[2] + bias * dt])))
+    return np.array(out)
+
+
+def _jittered(truth: np.ndarray, sigma_xy: float, sigma_yaw: float, seed: int) -> np.ndarray:
+    """A filter's estimate: the truth with independent pose noise (its map holds it)."""
+    rng = np.random.default_rng(seed)
+    noise = rng.normal(size=truth.shape) * np.array([sigma_xy, sigma_xy, sigma_yaw])
+    return truth + noise
+
+
+def test_odometry_calibration_recovers_wheel_scale_and_gyro_bias() -> None:
+    truth = _route([(0, 0), (200, 0), (200, 150), (0, 150), (0, 0), (120, 0)], step=1.0)
+    dt = 0.2  # 5 m/s, 164 s
+    t_s = np.arange(truth.shape[0]) * dt
+    bias = np.deg2rad(15.0) / 3600.0
+    odometry = _odometry_of(truth, 1.008, bias, dt)
+    estimate = _jittered(truth, 0.1, np.deg2rad(0.2), seed=1)
+    scale, fitted = pl.odometry_calibration(odometry, estimate, t_s, 20.0)
+    assert abs(scale * 1.008 - 1.0) < 3e-4
+    # the slope's standard error here is 3.5 % of the bias
+    assert abs(fitted - bias) < 0.15 * bias
+    calibrated = pl.calibrated_odometry(odometry, t_s, scale, fitted)
+    # the calibrated odometry is far closer to the truth than dead reckoning or the filter
+    assert _rmse(odometry, truth) > 0.5
+    assert _rmse(calibrated, truth) < 0.05 < _rmse(estimate, truth)
+    np.testing.assert_allclose(pl.calibrated_odometry(odometry, t_s, 1.0, 0.0), odometry, atol=1e-9)
+
+
+def test_revisit_drive_with_the_calibrated_odometry_chain() -> None:
+    """The good-gyro graph: the odometry (0.6 % long, a 15 deg/h gyro bias) calibrated to
+    a jittery filter estimate and chained tightly, loops through the look-alike lattice;
+    no false loop, and the result is closer to the truth than the filter's poses."""
+    walls = _lattice()
+    truth = _route([(25, 25), (115, 25), (115, 85), (25, 85), (25, 25), (85, 25)])
+    dt = 0.1
+    t_s = np.arange(truth.shape[0]) * dt
+    odometry = _odometry_of(truth, 1.006, np.deg2rad(15.0) / 3600.0, dt)
+    estimate = _jittered(truth, 0.05, np.deg2rad(0.2), seed=2)
+    points = [_scan(q, walls) for q in truth]
+    p = dataclasses.replace(pl.BackendParams(), **pl.GOOD_GYRO)  # type: ignore[arg-type]
+    result = pl.optimise_keyframes(
+        pm.KeyframeScans(estimate, points, np.zeros(2)), p, odometry, t_s
+    )
+    assert result.calibration is not None
+    assert result.stats.accepted >= 5
+    for lp in result.loops:
+        err = se2.between(se2.between(truth[lp.j], truth[lp.i]), lp.z)
+        assert np.hypot(err[0], err[1]) < 0.5, lp
+    assert _rmse(result.poses, truth) < 0.25 * _rmse(estimate, truth)
+    # the graph keeps the first pose (where the odometry starts), not the filter's frame
+    np.testing.assert_allclose(result.poses[0], estimate[0], atol=1e-2)
