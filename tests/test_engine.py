@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from slam_core.backend import final_result
 from slam_core.calibration import Extrinsic
 from slam_core.config import RunParams
 from slam_core.engine import SlamEngine, SlamInputs
@@ -111,14 +112,15 @@ def drifting_odometry(poses: np.ndarray, scale: float, yaw_bias_per_step: float)
 
 
 def make_inputs(
-    laps: float = 1.1, rate_hz: float = 10.0, n_beams: int = 181
+    laps: float = 1.1, rate_hz: float = 10.0, n_beams: int = 181, yaw_bias: float = 0.004
 ) -> tuple[SlamInputs, Trajectory]:
+    """The loop world; odometry 3 % long with a gyro bias of ``yaw_bias`` rad/s."""
     segs = city_segments()
     t_ns, gt = loop_path(speed=6.0, rate_hz=rate_hz, laps=laps)
     angles = np.deg2rad(np.linspace(-95.0, 95.0, n_beams))
     extr = Extrinsic(np.eye(3), np.array([0.8, 0.0, 1.5]))
     ranges = np.stack([ray_cast(p, angles, segs, extr.translation, 75.0) for p in gt])
-    odo = drifting_odometry(gt, scale=1.03, yaw_bias_per_step=0.004 / rate_hz)
+    odo = drifting_odometry(gt, scale=1.03, yaw_bias_per_step=yaw_bias / rate_hz)
     inputs = SlamInputs(t_ns, ranges, angles, extr, Trajectory(t_ns, odo))
     return inputs, Trajectory(t_ns, gt)
 
@@ -334,3 +336,33 @@ def test_a_checkpoint_written_before_the_engine_split_restores() -> None:
     assert digest(traj.poses) == reference["poses_sha256"]
     assert digest(grid.to_dense().log_odds) == reference["log_odds_sha256"]
     assert digest(engine.particles) == reference["particles_sha256"]
+
+
+def test_loop_closure_on_the_calibrated_odometry_is_the_same_chunked(tmp_path: Path) -> None:
+    """A good gyro (10 deg/h; the heading prior on): the back end chains the odometry
+    calibrated to the filter, and a run in restored chunks gives the same bytes."""
+    inputs, gt = make_inputs(yaw_bias=np.deg2rad(10.0) / 3600.0)
+    params = RunParams(
+        **{**FAST, "scan_stride": 2, "particles": 20, "heading_sigma_deg": 0.2},
+        free_stop=0.4,
+        loop_closure=True,
+    )
+    whole = SlamEngine(inputs, params)
+    whole.run()
+    a = final_result(whole, params)
+    path = tmp_path / "state.npz"
+    engine = SlamEngine(inputs, params)
+    while not engine.done:
+        engine.run(max_scans=53)
+        engine.save_state(path)
+        engine = SlamEngine.restore(inputs, params, path)
+    b = final_result(engine, params)
+    assert np.array_equal(a.trajectory.poses, b.trajectory.poses)
+    assert np.array_equal(a.grid.to_dense().log_odds, b.grid.to_dense().log_odds)
+    loops = a.stats["loop_closure"]
+    # the 3 % wheel scale error, fitted to the filter's path
+    assert abs(loops["odometry_scale"] * 1.03 - 1.0) < 0.005, loops
+    truth = gt.interpolate(a.trajectory.t_ns)[:, :2]
+    filt = whole.trajectory()
+    # 0.16 m against the filter's 0.19 m and dead reckoning's 1.35 m
+    assert _rmse_aligned(a.trajectory.xy, truth) < min(0.25, _rmse_aligned(filt.xy, truth))
