@@ -116,6 +116,7 @@ def run_one(dataset: Path, overrides: dict[str, Any]) -> dict[str, Any]:
         "dr_raw_rmse": te.get("dead_reckoning", {}).get("raw", {}).get("rmse"),
         "rpe": s.get("bench_rpe"),
         "wall_s": s["bench_wall_s"],
+        "loop_closure": s["filter"].get("loop_closure"),
     }
 
 
@@ -135,7 +136,12 @@ def _print_row(label: str, r: dict[str, Any]) -> None:
 
 
 def cmd_speed(args: argparse.Namespace, overrides: dict[str, Any]) -> list[dict[str, Any]]:
-    drive = ensure_drive(args.cache, args.duration or 1160.0, args.seed)
+    # --gyro-bias-deg-h: the same drive with a good gyro (the car profile's good-gyro
+    # settings need a drift of 30 deg/h or less; the generator's default draws 31-62)
+    config = None
+    if args.gyro_bias_deg_h is not None:
+        config = SynthConfig().with_gyro_bias_deg_h(args.gyro_bias_deg_h)
+    drive = ensure_drive(args.cache, args.duration or 1160.0, args.seed, config)
     params = {"particles": 100, "resolution": 0.2, "scan_stride": 1, **overrides}
     r = run_one(drive, params)
     _print_row("full drive", r)
@@ -374,6 +380,11 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="accuracy: drives with the generator's default speeds, wheel and gyro errors "
         "(with --worlds city --hz 100: the drives of the accuracy figures before the matrix)",
+    )
+    parser.add_argument(
+        "--gyro-bias-deg-h",
+        type=float,
+        help="speed: the drive's largest gyro bias (deg/h; default: the generator's)",
     )
     parser.add_argument("--only", nargs="+", help="ablation: variants whose name has one of these")
     parser.add_argument("--set", action="append", default=[], help="RunParams key=JSON value")

@@ -201,8 +201,10 @@ class RunParams(BaseModel):
             "(slam_core.posegraph_loops: keyframes, loop candidates from the pose "
             "uncertainty, correlative matching against submaps, verification by score, "
             "ambiguity, a Mahalanobis gate and pairwise consistency, a robust SE(2) graph "
-            "solved by GTSAM) and rebuild the map from it. Any length of drive: above "
-            "20000 keyframes they are thinned (summary.json: filter.loop_closure)."
+            "solved by GTSAM) and rebuild the map from it. With the heading prior on (a "
+            "good gyro) the graph chains the odometry calibrated to the filter (distance "
+            "scale, gyro bias). Any length of drive: above 20000 keyframes they are "
+            "thinned (summary.json: filter.loop_closure)."
         ),
     )
     loop_closure_keyframe: float = Field(
