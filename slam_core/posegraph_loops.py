@@ -67,7 +67,7 @@ from slam_core.posegraph_match import (
     match,
     match_covariance,
 )
-from slam_core.posegraph_odometry import calibrated_odometry, odometry_calibration
+from slam_core.posegraph_odometry import calibrated_odometry, odometry_calibration, travelled
 
 CHI2_3DOF_999 = 16.27  # 99.9 % quantile of chi2 with 3 degrees of freedom
 
@@ -264,12 +264,6 @@ def carry(poses: np.ndarray, key: np.ndarray, key_new: np.ndarray) -> np.ndarray
     out = via_before + w * d
     out[:, 2] = poses[:, 2] + se2.wrap(out[:, 2] - poses[:, 2])
     return out
-
-
-def travelled(poses: np.ndarray) -> np.ndarray:
-    """(N,) path length from the first pose (m)."""
-    step = np.hypot(*np.diff(poses[:, :2], axis=0).T)
-    return np.concatenate([[0.0], np.cumsum(step)])
 
 
 # --- uncertainty ------------------------------------------------------------------------

@@ -18,10 +18,11 @@ from __future__ import annotations
 import numpy as np
 
 from slam_core import se2
+from slam_core.errors import GeometryError
 
 
-def path_length(poses: np.ndarray) -> np.ndarray:
-    """(K,) path length from the first pose (m)."""
+def travelled(poses: np.ndarray) -> np.ndarray:
+    """(N,) path length from the first pose (m)."""
     step = np.hypot(*np.diff(poses[:, :2], axis=0).T)
     return np.concatenate([[0.0], np.cumsum(step)])
 
@@ -35,7 +36,8 @@ def odometry_calibration(
     (long chords: the filter's pose jitter averages out, the scale error does not); the
     bias is the slope over time of the odometry's heading minus the estimate's (the
     filter's map holds its heading, so their difference is the gyro's drift)."""
-    dist = path_length(odometry)
+    _check(odometry, t_s, estimate)
+    dist = travelled(odometry)
     if odometry.shape[0] < 2 or dist[-1] <= 0.0:
         return 1.0, 0.0
     end = np.searchsorted(dist, dist + chord)
@@ -60,6 +62,7 @@ def calibrated_odometry(
 ) -> np.ndarray:
     """(K, 3) ``odometry`` re-integrated from its own first pose with each step's
     translation times ``scale`` and its turn less ``bias`` (rad/s) times its duration."""
+    _check(odometry, t_s)
     z = se2.between(odometry[:-1], odometry[1:])
     yaw_step = z[:, 2] - bias * np.diff(np.asarray(t_s, dtype=np.float64))
     yaw = odometry[0, 2] + np.concatenate([[0.0], np.cumsum(yaw_step)])
@@ -71,3 +74,13 @@ def calibrated_odometry(
     out[:, 1] = odometry[0, 1] + np.concatenate([[0.0], np.cumsum(dy)])
     out[:, 2] = yaw
     return out
+
+
+def _check(odometry: np.ndarray, t_s: np.ndarray, estimate: np.ndarray | None = None) -> None:
+    k = np.shape(odometry)[0]
+    if np.ndim(odometry) != 2 or np.shape(odometry)[1] != 3 or k < 1:
+        raise GeometryError(f"odometry must be (K, 3) with K >= 1, got {np.shape(odometry)}")
+    if np.shape(t_s) != (k,):
+        raise GeometryError(f"stamps must be ({k},), got {np.shape(t_s)}")
+    if estimate is not None and np.shape(estimate) != np.shape(odometry):
+        raise GeometryError(f"estimate must be {np.shape(odometry)}, got {np.shape(estimate)}")

@@ -13,6 +13,7 @@ from shared_paths import CARMEN
 from slam_core import posegraph as pg
 from slam_core import posegraph_loops as pl
 from slam_core import posegraph_match as pm
+from slam_core import posegraph_odometry as po
 from slam_core import se2
 from slam_core.metrics import align_se2
 
@@ -272,15 +273,15 @@ def test_odometry_calibration_recovers_wheel_scale_and_gyro_bias() -> None:
     bias = np.deg2rad(15.0) / 3600.0
     odometry = _odometry_of(truth, 1.008, bias, dt)
     estimate = _jittered(truth, 0.1, np.deg2rad(0.2), seed=1)
-    scale, fitted = pl.odometry_calibration(odometry, estimate, t_s, 20.0)
+    scale, fitted = po.odometry_calibration(odometry, estimate, t_s, 20.0)
     assert abs(scale * 1.008 - 1.0) < 3e-4
     # the slope's standard error here is 3.5 % of the bias
     assert abs(fitted - bias) < 0.15 * bias
-    calibrated = pl.calibrated_odometry(odometry, t_s, scale, fitted)
+    calibrated = po.calibrated_odometry(odometry, t_s, scale, fitted)
     # the calibrated odometry is far closer to the truth than dead reckoning or the filter
     assert _rmse(odometry, truth) > 0.5
     assert _rmse(calibrated, truth) < 0.05 < _rmse(estimate, truth)
-    np.testing.assert_allclose(pl.calibrated_odometry(odometry, t_s, 1.0, 0.0), odometry, atol=1e-9)
+    np.testing.assert_allclose(po.calibrated_odometry(odometry, t_s, 1.0, 0.0), odometry, atol=1e-9)
 
 
 def test_revisit_drive_with_the_calibrated_odometry_chain() -> None:
