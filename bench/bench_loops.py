@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import sys
 import tempfile
@@ -62,7 +63,11 @@ def engine_of(drive: Path, overrides: dict[str, Any]) -> tuple[SlamEngine, RunPa
 
 
 def state_path(args: argparse.Namespace, drive: Path) -> Path:
-    return args.states / f"{drive.name}.npz"
+    """The saved filter of a drive; with ``--set`` overrides, one per set of them."""
+    if not args.run_overrides:
+        return args.states / f"{drive.name}.npz"
+    key = json.dumps(args.run_overrides, sort_keys=True).encode()
+    return args.states / f"{drive.name}_{hashlib.sha256(key).hexdigest()[:8]}.npz"
 
 
 def cmd_state(args: argparse.Namespace, cells: list[tuple[str, float, int]]) -> None:
