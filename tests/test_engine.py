@@ -7,8 +7,8 @@ gyro bias, so dead reckoning drifts and SLAM must beat it.
 
 from __future__ import annotations
 
-import hashlib
 import json
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -319,23 +319,33 @@ def test_heading_prior_beats_dead_reckoning(world: tuple[SlamInputs, Trajectory]
 
 def test_a_checkpoint_written_before_the_engine_split_restores() -> None:
     """tests/data/engine_state_v1.npz was saved mid-run by the engine of session 3 (one
-    class); restored and run to the end it gives the bytes that engine's uninterrupted run
-    gave (digests in engine_state_v1.json)."""
+    class). Restored, the engine holds every array of that file bit for bit (fields the
+    file predates keep their initial values), and running on from it gives the same bytes
+    as running on from the same state saved and restored in today's format.
+
+    (The file's run is not compared with an uninterrupted run here: numpy picks its BLAS
+    and SIMD kernels per CPU, so the filter's bytes are the same on one machine, not from
+    one machine to another; bench/RESULTS.md, session 5.)"""
     data = Path(__file__).parent / "data"
     reference = json.loads((data / "engine_state_v1.json").read_text())
     inputs, _ = make_inputs(**reference["inputs"])
     params = RunParams(**reference["params"])
     engine = SlamEngine.restore(inputs, params, data / "engine_state_v1.npz")
     assert 0 < engine.scans_done < engine.n_scans
+    with np.load(data / "engine_state_v1.npz") as stored:
+        now = engine.state_dict()
+        # the file's own header (format version, parameters, input fingerprint) aside
+        for key in set(stored.files) - {"version", "params_json", "fingerprint"}:
+            nan = stored[key].dtype.kind == "f"  # neff is NaN for the scans not run yet
+            assert np.array_equal(now[key], stored[key], equal_nan=nan), key
+    with tempfile.TemporaryDirectory() as tmp:
+        again = SlamEngine.restore(inputs, params, engine.save_state(Path(tmp) / "v2.npz"))
     engine.run()
-    traj, grid, _ = engine.result()
-
-    def digest(a: np.ndarray) -> str:
-        return hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
-
-    assert digest(traj.poses) == reference["poses_sha256"]
-    assert digest(grid.to_dense().log_odds) == reference["log_odds_sha256"]
-    assert digest(engine.particles) == reference["particles_sha256"]
+    again.run()
+    a, b = engine.result(), again.result()
+    assert np.array_equal(a[0].poses, b[0].poses)
+    assert np.array_equal(a[1].to_dense().log_odds, b[1].to_dense().log_odds)
+    assert np.array_equal(engine.particles, again.particles)
 
 
 def test_loop_closure_on_the_calibrated_odometry_is_the_same_chunked(tmp_path: Path) -> None:
