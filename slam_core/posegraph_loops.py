@@ -164,8 +164,12 @@ class BackendParams:
         scaled: dict[str, object] = {k: getattr(base, k) * f for k in lengths}
         if resolution <= 0.1:
             # a laser log's: short dense scans, so refine the steps by scan matching; a
-            # filter that may break its map in tight rooms, so a wider uncertainty
+            # filter that may break its map in tight rooms, so a wider uncertainty; long
+            # plain corridors make true loops look ambiguous, so a looser second-peak test
+            # (0.9: ACES 0.164/0.145/0.145 -> 0.130/0.104/0.122 m over drift seeds 0-2,
+            # Intel unchanged within 0.004 m; PCM and the gate catch what it lets through)
             scaled.update(
+                max_second=0.9,
                 seq_refine=True,
                 chain_q_xy=0.1**2,
                 chain_q_yaw=math.radians(0.2) ** 2,
