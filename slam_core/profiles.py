@@ -62,12 +62,16 @@ PROFILES: dict[str, dict[str, Any]] = {"car": {}, "indoor": INDOOR}
 # 100 Hz s2 0.30 -> 0.36 m, mixed 20 Hz s2 1.24 -> 1.66 m), mean aligned ATE 3.98 -> 0.86
 # m, worst 13.4 -> 2.05 m, cells worse than dead reckoning 15 -> 1. Without the heading
 # prior they lose on suburb and mixed, and the prior itself fails a gyro of 400-800 deg/h
-# (tests/test_engine.py), hence only for a gyro measured to be good.
+# (tests/test_engine.py), hence only for a gyro measured to be good. With such a gyro the
+# back end chains the odometry calibrated to the filter (distance scale, gyro bias), and
+# loop closure is better than the filter alone on all 24 cells (session 5: mean 0.92 ->
+# 0.46 m, worst 2.27 -> 1.04 m, worst raw 3.50 -> 1.37 m; the 1160 s drive 0.41 -> 0.05 m).
 CAR_GOOD_GYRO: dict[str, Any] = {
     "free_stop": 0.4,
     "noise_xy_frac": 0.0,
     "noise_xy_per_sqrt_m": 0.0212,
     "heading_sigma_deg": 0.2,
+    "loop_closure": True,
 }
 # Heading drift while standing still (deg/h) up to which the gyro counts as good: a
 # fibre-optic gyro drifts 0.1-10 deg/h, a MEMS one hundreds; the matrix covers 5-20.
