@@ -175,6 +175,18 @@ class RunParams(BaseModel):
     )
     noise_xy_floor: float = Field(0.0, ge=0.0, description="xy noise std (m) added every scan.")
     noise_yaw_floor: float = Field(0.0, ge=0.0, description="Yaw noise std (rad) every scan.")
+    scale_distance: float | None = Field(
+        None,
+        gt=0.0,
+        description=(
+            "Online odometry scale (m): the translation of every odometry step is multiplied "
+            "by a scale estimated from the filter's own motion, a leaky average over this "
+            "many metres of the estimate's displacement along the direction of travel over "
+            "the odometry's between two updates (bounded to 0.95-1.05), so a wheel-size "
+            "error corrected where the scan fixes the along-street position is carried "
+            "along streets where it does not. None: off (default)."
+        ),
+    )
 
     # --- bad input ----------------------------------------------------------------------
     update_distance: float = Field(

@@ -9,7 +9,10 @@ Per scan ``i`` (odometry pose ``o_i``, the dead-reckoned trajectory at the scan 
 
 1. prediction: the body-frame increment ``u = o_{i-1}^{-1} o_i`` (an encoder jump, i.e. a
    step faster than ``max_speed`` / ``max_yaw_rate``, is replaced by the last good
-   velocity) plus Gaussian noise in proportion to ``|u|`` moves every particle;
+   velocity) plus Gaussian noise in proportion to ``|u|`` moves every particle; with
+   ``scale_distance`` its translation is first multiplied by an online odometry scale, a
+   leaky average over that many metres of the estimate's displacement between two
+   updates along the odometry's direction of travel over the odometry's distance;
 2. once the car has moved ``update_distance`` (or turned ``update_yaw``) since the last
    update, and if the scan has at least ``min_points`` valid returns: correlation of the
    scan with the map over ``(2k+1)^2`` xy offsets (then 3 x 3 around the best one at each
@@ -65,8 +68,14 @@ from slam_core.particle_filter import (
     predict,
     resample_indices,
 )
-from slam_core.se2 import relative_motion
+from slam_core.se2 import compose, relative_motion
 from slam_core.trajectory import Trajectory
+
+# The online odometry scale (``scale_distance``): steps shorter than this (m) between two
+# updates are not used, and the scale stays within these bounds (wheel sizes are known to
+# a few per cent at worst).
+SCALE_MIN_STEP_M = 0.2
+SCALE_BOUNDS = (0.95, 1.05)
 
 
 @dataclass(frozen=True)
@@ -201,6 +210,9 @@ class SlamEngine:
             inc = self._odometry_increment(i)
             self._still = bool(np.hypot(inc[0], inc[1]) < 1e-4 and abs(inc[2]) < 1e-5)
             self.state.since_update += (np.hypot(inc[0], inc[1]), abs(inc[2]))
+            if p.scale_distance is not None:
+                self.state.odo_since_update = compose(self.state.odo_since_update, inc)
+                inc = inc * (self.state.odo_scale[0], self.state.odo_scale[0], 1.0)
             sigma = motion_noise_sigma(
                 inc,
                 p.noise_xy_frac,
@@ -258,6 +270,8 @@ class SlamEngine:
             gain = 1.0 - np.exp(-min(self.state.since_update[0], 1e6) / p.heading_distance)
             off = float(np.angle(np.exp(1j * (pose[2] - self._odo[i, 2]))))
             self.state.heading_ref[0] += gain * (off - self.state.heading_ref[0])
+        if p.scale_distance is not None:
+            self._update_scale(pose, p.scale_distance)
         self.state.since_update[:] = 0.0
         self.state.timings["mapping"] += time.perf_counter() - t3
 
@@ -271,6 +285,24 @@ class SlamEngine:
             return self.state.last_rate * dt
         self.state.last_rate = inc / dt
         return inc
+
+    def _update_scale(self, pose: np.ndarray, distance: float) -> None:
+        """The odometry scale follows the estimate's own motion since the last update: its
+        displacement along the odometry's direction of travel over the odometry's distance.
+        Where the scan leaves the along-street position free the estimate moves by exactly
+        scale x odometry and the scale stays; only corrections move it."""
+        st = self.state
+        rel = st.odo_since_update
+        dist = float(np.hypot(rel[0], rel[1]))
+        if dist >= SCALE_MIN_STEP_M:  # a turn on the spot says nothing about distance
+            c, s = np.cos(st.update_pose[2]), np.sin(st.update_pose[2])
+            along = np.array([c * rel[0] - s * rel[1], s * rel[0] + c * rel[1]]) / dist
+            ratio = float((pose[:2] - st.update_pose[:2]) @ along) / dist
+            gain = 1.0 - np.exp(-dist / distance)
+            scale = st.odo_scale[0] + gain * (ratio - st.odo_scale[0])
+            st.odo_scale[0] = min(max(scale, SCALE_BOUNDS[0]), SCALE_BOUNDS[1])
+        st.update_pose = pose.copy()
+        st.odo_since_update = np.zeros(3)
 
     def _correlation_update(self, points: np.ndarray, i: int) -> None:
         p = self.params
@@ -357,6 +389,7 @@ class SlamEngine:
                 "p05": float(np.percentile(neff, 5)) if neff.size else None,
             },
             "timings_s": {k: float(v) for k, v in self.state.timings.items()},
+            "odo_scale": float(self.state.odo_scale[0]),
             "map_tiles": self.state.grid.n_tiles,
             "map_bytes": self.state.grid.memory_bytes,
             "points_per_scan_mean": float(self.state.n_points[: self.state.scans_done].mean())

@@ -58,7 +58,10 @@ class FilterState:
     poses (S, 3), neff (S,), n_points (S,): per processed scan (S after stride and
     ``max_scans``); last_rate: (3,) last good odometry velocity (m/s, m/s, rad/s);
     since_update: (2,) distance (m) and turn (rad) since the last update; heading_ref:
-    (1,) the heading prior's reference, a leaky average of estimate minus odometry yaw.
+    (1,) the heading prior's reference, a leaky average of estimate minus odometry yaw;
+    odo_scale: (1,) the odometry's distance scale (``scale_distance``); update_pose: (3,)
+    the estimate at the last update; odo_since_update: (3,) the odometry's motion since
+    then, in that update's odometry frame (m, m, rad), before the scale.
     """
 
     rng: np.random.Generator = _stored("rng", "rng_state")
@@ -73,6 +76,9 @@ class FilterState:
     last_rate: np.ndarray = _stored("array")
     since_update: np.ndarray = _stored("array")
     heading_ref: np.ndarray = _stored("array", optional=True)  # not in the first checkpoints
+    odo_scale: np.ndarray = _stored("array", optional=True)  # nor these (session 5)
+    update_pose: np.ndarray = _stored("array", optional=True)
+    odo_since_update: np.ndarray = _stored("array", optional=True)
     grid: TiledGrid = _stored("grid")
 
     @classmethod
@@ -91,6 +97,9 @@ class FilterState:
             last_rate=np.zeros(3),
             since_update=np.zeros(2),
             heading_ref=np.zeros(1),
+            odo_scale=np.ones(1),
+            update_pose=np.zeros(3),
+            odo_since_update=np.zeros(3),
             grid=TiledGrid(params.resolution, params.tile_size),
         )
 

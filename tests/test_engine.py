@@ -111,14 +111,16 @@ def drifting_odometry(poses: np.ndarray, scale: float, yaw_bias_per_step: float)
 
 
 def make_inputs(
-    laps: float = 1.1, rate_hz: float = 10.0, n_beams: int = 181
+    laps: float = 1.1, rate_hz: float = 10.0, n_beams: int = 181, scale: float = 1.03
 ) -> tuple[SlamInputs, Trajectory]:
+    """The loop's scans, odometry that reads ``scale`` times the distance driven (and a
+    gyro bias), and the ground truth."""
     segs = city_segments()
     t_ns, gt = loop_path(speed=6.0, rate_hz=rate_hz, laps=laps)
     angles = np.deg2rad(np.linspace(-95.0, 95.0, n_beams))
     extr = Extrinsic(np.eye(3), np.array([0.8, 0.0, 1.5]))
     ranges = np.stack([ray_cast(p, angles, segs, extr.translation, 75.0) for p in gt])
-    odo = drifting_odometry(gt, scale=1.03, yaw_bias_per_step=0.004 / rate_hz)
+    odo = drifting_odometry(gt, scale=scale, yaw_bias_per_step=0.004 / rate_hz)
     inputs = SlamInputs(t_ns, ranges, angles, extr, Trajectory(t_ns, odo))
     return inputs, Trajectory(t_ns, gt)
 
@@ -163,6 +165,7 @@ def test_slam_beats_dead_reckoning(world: tuple[SlamInputs, Trajectory]) -> None
         {"heading_sigma_deg": 0.2, "heading_distance": 20.0},
         {"correlation": "field", "field_sigma": 0.3},
         {"free_stop": 0.4, "noise_xy_frac": 0.0, "noise_xy_per_sqrt_m": 0.02},
+        {"scale_distance": 50.0, "heading_sigma_deg": 0.2},
     ],
 )
 def test_chunked_run_with_restore_is_bit_identical(
@@ -191,6 +194,7 @@ def test_chunked_run_with_restore_is_bit_identical(
     assert np.array_equal(dense_a.origin, dense_b.origin)
     assert np.array_equal(whole.particles, engine.particles)
     assert stats_a["resamples"] == stats_b["resamples"]
+    assert stats_a["odo_scale"] == stats_b["odo_scale"]
     assert not list(tmp_path.glob("*.tmp"))
 
 
@@ -313,6 +317,20 @@ def test_heading_prior_beats_dead_reckoning(world: tuple[SlamInputs, Trajectory]
     dr = _rmse_aligned(inputs.odometry.xy, gt.xy)
     assert slam < 0.4 * dr, (slam, dr)
     assert engine.state_dict()["heading_ref"].shape == (1,)
+
+
+@pytest.mark.parametrize("odometry_scale", [1.01, 1.0])
+def test_online_scale_finds_the_wheel_error(odometry_scale: float) -> None:
+    """Odometry reading 1 % too far: the online scale finds 1 / 1.01 within 0.3 %, which
+    dead reckoning's 1.0 misses by 1 %; with true odometry it stays at 1 (only
+    corrections move it)."""
+    inputs, gt = make_inputs(scale=odometry_scale)
+    engine = SlamEngine(inputs, RunParams(**FAST, scale_distance=50.0))
+    engine.run()
+    truth = 1.0 / odometry_scale
+    assert abs(engine.stats()["odo_scale"] - truth) < 0.003, (engine.stats()["odo_scale"], truth)
+    assert _rmse_aligned(engine.trajectory().xy, gt.xy) < 0.1
+    assert SlamEngine(inputs, RunParams(**FAST, max_scans=50)).stats()["odo_scale"] == 1.0
 
 
 def test_a_checkpoint_written_before_the_engine_split_restores() -> None:
