@@ -110,6 +110,7 @@ def run_one(dataset: Path, overrides: dict[str, Any]) -> dict[str, Any]:
         "updates": s["filter"]["updates"],
         "resamples": s["filter"]["resamples"],
         "neff_mean": s["filter"]["neff"]["mean"],
+        "odo_scale": s["filter"].get("odo_scale"),
         "slam_rmse": te.get("slam", {}).get("aligned", {}).get("rmse"),
         "dr_rmse": te.get("dead_reckoning", {}).get("aligned", {}).get("rmse"),
         "slam_raw_rmse": te.get("slam", {}).get("raw", {}).get("rmse"),
@@ -184,10 +185,13 @@ def matrix_config(world: str, hz: float, seed: int, knobs_by_seed: bool = True) 
 
 def drive_truth(drive: Path) -> dict[str, float]:
     """The drive's drawn errors (synth.json): wheel-diameter errors in %, gyro bias in
-    deg/h, route length in m."""
+    deg/h, route length in m, and the distance scale that corrects the odometry (the mean
+    of the wheels' true over nominal diameter)."""
     record = json.loads((drive / "synth.json").read_text())
     true, nominal = record["true"], record["nominal"]
+    ratios = [true[f"{w}_diameter_m"] / nominal[f"{w}_diameter_m"] for w in ("left", "right")]
     return {
+        "distance_scale": sum(ratios) / 2,
         "left_wheel_error_pct": 100 * (true["left_diameter_m"] / nominal["left_diameter_m"] - 1),
         "right_wheel_error_pct": 100 * (true["right_diameter_m"] / nominal["right_diameter_m"] - 1),
         "gyro_bias_deg_h": true["gyro_bias_rad_s"] * 180.0 / 3.141592653589793 * 3600.0,
@@ -239,7 +243,10 @@ def _cell(r: dict[str, Any]) -> str:
 
 def _drive_text(r: dict[str, Any]) -> str:
     d = r["drive"]
-    return (
+    scale = ""
+    if r.get("odo_scale") is not None and r["odo_scale"] != 1.0:
+        scale = f"scale {r['odo_scale']:.4f} (true {d['distance_scale']:.4f}), "
+    return scale + (
         f"top {d['speed_max_mps']:g} m/s, wheels {d['left_wheel_error_pct']:+.2f}/"
         f"{d['right_wheel_error_pct']:+.2f} %, gyro {d['gyro_bias_deg_h']:+.1f} deg/h, "
         f"{d['route_m'] / 1000:.1f} km"
