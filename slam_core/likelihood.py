@@ -97,6 +97,11 @@ def field_window(
     if occupied_window(shift, table, ty0, tx0, pool, ix0, iy0, mask) == 0:
         return FieldWindow(np.zeros(mask.shape, dtype=np.float32), ix0, iy0)
     dist = cv2.distanceTransform(mask, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    # OpenCV's square root of the exact squared distance differs by an ulp from process to
+    # process (its SIMD path depends on where its buffers land; seen on 14 of 896 windows
+    # of a CARMEN back end), which broke the same-bytes rule. The squared distance between
+    # cell centres is an integer: round it and take numpy's correctly rounded square root.
+    dist = np.sqrt(np.rint(np.square(dist, dtype=np.float64))).astype(np.float32)
     # Beyond 4 sigma the field is < 3e-4: write exact zeros there (cheaper, and the sum
     # of a far-off scan is 0, not rounding noise).
     scale = np.float32(-0.5 * (resolution / sigma) ** 2)

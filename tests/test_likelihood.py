@@ -41,6 +41,28 @@ def test_field_window_is_the_gaussian_of_the_distance_to_occupied_cells() -> Non
         assert win.field[r, c] == pytest.approx(want, abs=1e-5)
 
 
+def test_field_window_distances_are_exact_square_roots() -> None:
+    """Bit for bit: the field is computed from the correctly rounded square root of each
+    cell's integer squared distance (OpenCV's own square root differed by an ulp from
+    process to process, so a back end's result did too)."""
+    grid = TiledGrid(0.2, 8)
+    _trace(grid, np.zeros(3), _walls()[::40])  # a few points, so distances reach far
+    sigma, res = 2.0, 0.2  # and a wide field
+    win = likelihood.field_window(
+        (grid.shift, grid.table, grid.ty0, grid.tx0, grid.pool), (-70, -45, 70, 45), res, sigma
+    )
+    rows, cols = np.mgrid[0:90, 0:140]
+    cells = np.stack([cols.ravel() - 70, rows.ravel() - 45], axis=1)
+    occ = cells[grid.values_at_cells(cells) > 0]
+    d2 = ((cells[:, None, :] - occ[None, :, :]) ** 2).sum(axis=2).min(axis=1)
+    dist = np.sqrt(d2.astype(np.float64)).astype(np.float32).reshape(90, 140)
+    scale = np.float32(-0.5 * (res / sigma) ** 2)
+    near = dist < np.float32(4.0 * sigma / res)
+    want = np.zeros_like(dist)
+    want[near] = np.exp(scale * dist[near] * dist[near])
+    assert np.array_equal(win.field, want)
+
+
 def test_field_window_of_an_empty_map_is_zero() -> None:
     grid = TiledGrid(0.2, 8)
     win = likelihood.field_window(
