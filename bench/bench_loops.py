@@ -55,8 +55,10 @@ def cell_drive(args: argparse.Namespace, world: str, hz: float, seed: int) -> Pa
 
 
 def engine_of(drive: Path, overrides: dict[str, Any]) -> tuple[SlamEngine, RunParams, Any]:
+    """The cell's engine; its filter is the run's without the back end (``loop_closure``
+    off, so a state saved before a profile turned it on still restores)."""
     dataset = open_dataset(drive)
-    params = RunParams(frame_every=0, video=False, **overrides)
+    params = RunParams(frame_every=0, video=False, **{"loop_closure": False, **overrides})
     inputs = prepare_inputs(dataset, params, odometry_of(dataset))
     params, _ = resolve(params, inputs)
     return SlamEngine(inputs, params), params, dataset
@@ -139,6 +141,7 @@ def cmd_backend(args: argparse.Namespace, cells: list[tuple[str, float, int]]) -
             "stats": s.as_dict(),
             "active": c.graph.n_active,
             "calibration": calibration_stats(c.graph.calibration),
+            "lidar": None if c.graph.lidar is None else c.graph.lidar.as_dict(),
             "loop_err_max": float(errs.max()) if errs.size else None,
             "loop_err_p90": float(np.percentile(errs, 90)) if errs.size else None,
             "false_0_5m": int((errs > 0.5).sum()),

@@ -145,6 +145,7 @@ def final_result(engine: SlamEngine, params: RunParams) -> RunResult:
             "loops": len(c.graph.loops),
             "loops_active": c.graph.n_active,
             **calibration_stats(c.graph.calibration),
+            **({} if c.graph.lidar is None else c.graph.lidar.as_dict()),
             **c.graph.stats.as_dict(),
             "map_scans": int(c.mapped.shape[0]),
             "seconds": round(c.seconds, 3),

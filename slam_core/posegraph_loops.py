@@ -54,6 +54,7 @@ import numpy as np
 from slam_core import posegraph as pg
 from slam_core import se2
 from slam_core.errors import GeometryError
+from slam_core.lidar_scale import LidarScale, LidarScaleParams, lidar_scale
 from slam_core.likelihood import FieldWindow
 from slam_core.posegraph_match import (
     KeyframeScans,
@@ -104,6 +105,14 @@ class BackendParams:
     # from keyframe to keyframe, so its edges can be tight (``GOOD_GYRO``).
     odo_calibrate: bool = False
     calibration_chord: float = 20.0  # m of path: the chords the scale is fitted over
+    # ... and the scale measured by the lidar instead (scan-to-scan chords,
+    # slam_core.lidar_scale), where enough pairs see along the path
+    lidar_scale: bool = False
+    lidar: LidarScaleParams = field(default_factory=LidarScaleParams)
+    # The gyro's bias fitted again to the loop-closed graph (whose loops hold the heading
+    # better than the filter's map), the chain re-integrated and the graph solved again,
+    # this many times.
+    recalibrate: int = 0
     seq_edges: bool = True  # chain the filter's steps (without: odometry and loops only)
     # --- uncertainty along the chain (gating) ------------------------------------------
     chain_q_xy: float = 0.05**2  # m^2 per metre of path
@@ -200,6 +209,8 @@ class BackendParams:
 # bench/RESULTS.md, session 5.
 GOOD_GYRO: dict[str, object] = {
     "odo_calibrate": True,
+    "lidar_scale": True,
+    "recalibrate": 3,
     "seq_edges": False,
     "odo_sigma_xy": 0.003,
     "odo_frac": 0.005,
@@ -580,6 +591,7 @@ class BackendResult:
     n_active: int
     # (distance scale, heading-rate bias rad/s) the odometry was calibrated with
     calibration: tuple[float, float] | None = None
+    lidar: LidarScale | None = None  # the lidar's measurement of the scale, if made
 
 
 def optimise_keyframes(
@@ -596,12 +608,19 @@ def optimise_keyframes(
     x = np.asarray(poses, dtype=np.float64).copy()
     dist = travelled(x)  # path is measured on the filter's poses, fixed over rounds
     calibration = None
+    measured: LidarScale | None = None
+    raw = odometry
     if odometry is not None and p.odo_calibrate:
         if t_s is None:
             raise GeometryError("odometry calibration needs the keyframes' stamps")
         calibration = odometry_calibration(odometry, x, t_s, p.calibration_chord)
+        if p.lidar_scale:
+            measured = lidar_scale(odometry, t_s, calibration[1], points, p.lidar)
+            if measured.scale is not None:
+                calibration = (measured.scale, calibration[1])
         odometry = calibrated_odometry(odometry, t_s, *calibration)
-    base = sequential_edges(scans.at(x), p, odometry)
+    first = scans.at(x)
+    base = sequential_edges(first, p, odometry)
     stats = LoopStats()
     loops: list[Loop] = []
     tested: set[tuple[int, int]] = set()
@@ -626,6 +645,13 @@ def optimise_keyframes(
         for phi in (*p.dcs_anneal, p.dcs_phi):
             x = pg.solve(x, edges, phi)
     stats.accepted = len(loops)
+    if calibration is not None and loops and raw is not None and t_s is not None:
+        for _ in range(p.recalibrate):
+            _, bias = odometry_calibration(raw, x, t_s, p.calibration_chord)
+            calibration = (calibration[0], bias)
+            base = sequential_edges(first, p, calibrated_odometry(raw, t_s, *calibration))
+            edges = _with_loops(base, loops)
+            x = pg.solve(x, edges, p.dcs_phi)
     if calibration is not None and not loops:
         # no loop was solved: the calibrated chain alone
         edges = base
@@ -635,7 +661,7 @@ def optimise_keyframes(
         x = anchored(x, np.asarray(poses, dtype=np.float64), weights)
     w = pg.edge_weights(x, edges, p.dcs_phi)
     n_active = int((w[edges.robust] > 0.5).sum())
-    return BackendResult(x, edges, loops, stats, n_active, calibration)
+    return BackendResult(x, edges, loops, stats, n_active, calibration, measured)
 
 
 def anchored(corrected: np.ndarray, reference: np.ndarray, weights: np.ndarray) -> np.ndarray:

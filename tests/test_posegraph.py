@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from shared_paths import CARMEN
 
+from slam_core import lidar_scale as ls
 from slam_core import posegraph as pg
 from slam_core import posegraph_loops as pl
 from slam_core import posegraph_match as pm
@@ -307,3 +308,79 @@ def test_revisit_drive_with_the_calibrated_odometry_chain() -> None:
     assert _rmse(result.poses, truth) < 0.25 * _rmse(estimate, truth)
     # the graph keeps the first pose (where the odometry starts), not the filter's frame
     np.testing.assert_allclose(result.poses[0], estimate[0], atol=1e-2)
+
+
+# --- the lidar's measurement of the odometry's scale ------------------------------------
+def _noisy_scans(poses: np.ndarray, walls: np.ndarray, seed: int) -> list[np.ndarray]:
+    """Scans from ``poses`` with 2 cm of range noise."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for q in poses:
+        pts = _scan(q, walls)
+        r = np.hypot(pts[:, 0], pts[:, 1])
+        out.append(pts * ((r + rng.normal(0.0, 0.02, r.shape)) / r)[:, None])
+    return out
+
+
+def test_registration_measures_the_chord_where_surfaces_face_along_the_path() -> None:
+    walls = _lattice()
+    p = ls.LidarScaleParams()
+    a, b = np.array([5.0, 25.0, 0.0]), np.array([15.0, 25.2, 0.01])  # an intersection ahead
+    true = se2.between(a, b)
+    guess = true + np.array([0.3, -0.1, 0.005])  # 3 % of the chord off, as bad wheels
+    src, dst = _scan(b, walls), _scan(a, walls)
+    got = ls.register(src, dst, guess, p)
+    assert got is not None
+    z, h = got
+    np.testing.assert_allclose(z, true, atol=5e-3)
+    # a featureless street: two parallel walls 200 m long, nothing across them
+    street = np.array([[-100.0, -8.0, 100.0, -8.0], [-100.0, 8.0, 100.0, 8.0]])
+    a, b = np.zeros(3), np.array([10.0, 0.0, 0.0])
+    along = np.array([1.0, 0.0])
+    src, dst = _scan(b, street), _scan(a, street)
+    assert ls.register(src, dst, se2.between(a, b), p, along) is None
+    got = ls.register(src, dst, se2.between(a, b), p)
+    assert got is not None
+    cov = np.linalg.inv(got[1] + 1e-9 * np.eye(3))
+    assert 1.0 / cov[0, 0] < p.min_information < 1.0 / cov[1, 1]
+
+
+def test_robust_ratio_ignores_a_pair_that_matched_the_wrong_corner() -> None:
+    rng = np.random.default_rng(3)
+    odo = np.full(40, 10.0)
+    along = 0.995 * odo + rng.normal(0.0, 0.005, 40)
+    along[7] = 10.0 * 0.995 + 3.0  # one block off
+    est = ls.robust_ratio(along, odo, np.full(40, 50.0))
+    assert abs(est - 0.995) < 3e-4
+    assert abs(float(along.sum() / odo.sum()) - 0.995) > 5e-3  # the plain ratio is not
+
+
+def test_lidar_scale_recovers_the_wheels_scale_the_filter_followed() -> None:
+    """The odometry 0.6 % long and the filter's path with it (a street it could not see
+    along): fitted to the filter the scale stays wrong; the lidar's chords measure it."""
+    walls = _lattice()
+    truth = _route([(25, 25), (115, 25), (115, 85), (25, 85), (25, 25), (85, 25)])
+    dt = 0.1
+    t_s = np.arange(truth.shape[0]) * dt
+    bias = np.deg2rad(10.0) / 3600.0
+    odometry = _odometry_of(truth, 1.006, bias, dt)
+    points = _noisy_scans(truth, walls, seed=4)
+    follower = _odometry_of(truth, 1.006, 0.0, dt)  # the filter: heading held, scale not
+    fitted, fitted_bias = po.odometry_calibration(odometry, follower, t_s, 20.0)
+    assert abs(fitted * 1.006 - 1.0) > 5e-3
+    got = ls.lidar_scale(odometry, t_s, fitted_bias, points, ls.LidarScaleParams())
+    assert got.scale is not None and got.informative >= 10
+    assert abs(got.scale * 1.006 - 1.0) < 5e-4
+    # the chain it calibrates is far closer to the truth than the one the filter gives
+    with_lidar = po.calibrated_odometry(odometry, t_s, got.scale, fitted_bias)
+    with_filter = po.calibrated_odometry(odometry, t_s, fitted, fitted_bias)
+    assert _rmse(with_lidar, truth) < 0.2 * _rmse(with_filter, truth)
+
+
+def test_lidar_scale_declines_without_enough_pairs_that_see_along_the_path() -> None:
+    street = np.array([[-500.0, -8.0, 500.0, -8.0], [-500.0, 8.0, 500.0, 8.0]])
+    truth = _route([(-200, 0), (200, 0)])
+    t_s = np.arange(truth.shape[0]) * 0.1
+    odometry = _odometry_of(truth, 1.006, 0.0, 0.1)
+    got = ls.lidar_scale(odometry, t_s, 0.0, _noisy_scans(truth, street, 5), ls.LidarScaleParams())
+    assert got.scale is None and got.pairs > 50 and got.informative < 10

@@ -1,0 +1,240 @@
+"""The odometry's distance scale measured by the lidar: scan-to-scan chords between keyframes.
+
+Loops cannot see a wheel-diameter error (a uniformly scaled trajectory closes every loop),
+and the filter's path follows the odometry's scale wherever a street has no structure
+along it, so a scale fitted to the filter's path keeps most of the wheels' error (grid
+world: 0.9987 for a true 0.9947). The lidar's ranges are metric, though: registering the
+cloud around keyframe ``m`` onto the cloud around keyframe ``k`` some metres of path
+earlier (point-to-line ICP, Censi 2008) measures their true displacement, precisely along
+the path wherever surfaces across it are in view (an intersection's facades, a parked
+car's end, a house front), and not at all on a featureless street, where the ICP's
+information along the path says so. The scale is the robust ratio of those displacements
+to the odometry's over the pairs that see along the path.
+
+The clouds around a keyframe are its neighbours' scans placed by the odometry, whose own
+scale error smears them and biases the chord towards that scale; so the clouds are rebuilt
+with each new estimate and the informative pairs registered again (the bias shrinks by
+about half per round).
+
+Poses (K, 3) [x, y, yaw] world, m and rad; points (P, 2) in the vehicle frame, m.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from slam_core import se2
+from slam_core.posegraph_match import local_cloud
+from slam_core.posegraph_odometry import calibrated_odometry, travelled
+
+
+@dataclass(frozen=True)
+class LidarScaleParams:
+    """Settings of the lidar's scale measurement (m unless named)."""
+
+    chord: float = 6.0  # path between the two keyframes of a pair
+    spacing: float = 4.0  # a pair starts every this many metres of path
+    half: float = 3.0  # a keyframe's cloud: the scans within this much path of it
+    cell: float = 0.05  # one point per cell of this size in a cloud
+    min_points: int = 50
+    max_points: int = 600  # a denser cloud is thinned evenly to this many
+    neighbours: int = 8  # points of a normal's neighbourhood ...
+    neighbour_reach: float = 2.0  # ... all within this distance
+    max_flatness: float = 0.1  # smaller / larger eigenvalue: the neighbourhood is a line
+    reach: tuple[float, ...] = (1.0, 0.5, 0.3)  # correspondence distance ...
+    reach_iterations: int = 3  # ... each for this many iterations, the last until done
+    iterations: int = 30
+    tolerance: float = 1e-5  # m and rad: the last step's size that ends the registration
+    cauchy: float = 0.05  # residual scale of the robust weights
+    min_matches: int = 30
+    # Information along the path (sum of weighted squared normal components, i.e. the
+    # number of well-matched points that face along the path) a pair needs to count.
+    min_information: float = 3.0
+    max_information: float = 100.0  # cap on a pair's weight: no one corner decides
+    min_pairs: int = 10  # fewer informative pairs: no measurement
+    rounds: int = 2  # clouds rebuilt with the estimate, informative pairs registered again
+    round_pairs: int = 200  # ... at most this many, the most informative
+
+
+@dataclass
+class LidarScale:
+    """What the measurement found: the scale (``None`` with fewer than ``min_pairs``
+    informative pairs), the pairs tried and informative, and each round's estimate."""
+
+    scale: float | None
+    pairs: int = 0
+    informative: int = 0
+    rounds: list[float] = field(default_factory=list)
+
+    def as_dict(self) -> dict[str, object]:
+        return {
+            "lidar_scale": None if self.scale is None else round(self.scale, 6),
+            "lidar_scale_pairs": self.pairs,
+            "lidar_scale_informative": self.informative,
+        }
+
+
+def line_normals(
+    points: np.ndarray, tree: cKDTree, p: LidarScaleParams
+) -> tuple[np.ndarray, np.ndarray]:
+    """(P, 2) unit normals of ``points`` (P, 2) and (P,) whether each point's neighbourhood
+    is a line (its normal means something)."""
+    k = min(p.neighbours, points.shape[0])
+    d, idx = tree.query(points, k=k)
+    nb = points[idx] - points[idx].mean(axis=1, keepdims=True)
+    cov = np.einsum("pki,pkj->pij", nb, nb) / k
+    w, v = np.linalg.eigh(cov)
+    flat = w[:, 0] / np.maximum(w[:, 1], 1e-12)
+    return v[:, :, 0], (flat < p.max_flatness) & (d[:, -1] < p.neighbour_reach)
+
+
+def register(
+    src: np.ndarray,
+    dst: np.ndarray,
+    guess: np.ndarray,
+    p: LidarScaleParams,
+    along: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The pose (3,) of ``src``'s frame in ``dst``'s by point-to-line ICP from ``guess``,
+    and its information (3, 3) (Gauss-Newton, robust weights); ``None`` when fewer than
+    ``min_matches`` points find a partner, or, given the unit direction ``along`` (2,),
+    when the first iteration's information along it is already below ``min_information``
+    (it only falls as the correspondence distance shrinks; most pairs of a featureless
+    street end there). Normals are the source's: its cloud is the nearer view of the
+    surfaces both see, so the denser."""
+    tree = cKDTree(dst)
+    normals, ok = line_normals(src, cKDTree(src), p)
+    x = np.asarray(guess, dtype=np.float64).copy()
+    h = np.zeros((3, 3))
+    for it in range(p.iterations):
+        reach = p.reach[min(it // p.reach_iterations, len(p.reach) - 1)]
+        c, s = np.cos(x[2]), np.sin(x[2])
+        rot = np.array([[c, s], [-s, c]])  # row vectors: q @ rot is R q
+        moved = src @ rot + x[:2]
+        d, j = tree.query(moved, distance_upper_bound=reach)
+        m = np.isfinite(d) & ok
+        if int(m.sum()) < p.min_matches:
+            return None
+        n = normals[m] @ rot
+        r = np.einsum("pi,pi->p", moved[m] - dst[j[m]], n)
+        q = src[m]
+        dq = np.column_stack([-s * q[:, 0] - c * q[:, 1], c * q[:, 0] - s * q[:, 1]])
+        jac = np.column_stack([n, np.einsum("pi,pi->p", n, dq)])
+        w = 1.0 / (1.0 + (r / p.cauchy) ** 2)
+        h = (jac * w[:, None]).T @ jac
+        if it == 0 and along is not None and _along_information(h, along) < p.min_information:
+            return None
+        step = -np.linalg.solve(h + 1e-9 * np.eye(3), (jac * w[:, None]).T @ r)
+        x += step
+        if it >= p.reach_iterations * len(p.reach) - 1 and np.abs(step).max() < p.tolerance:
+            break
+    return x, h
+
+
+def _along_information(h: np.ndarray, along: np.ndarray) -> float:
+    """Information (3, 3) ``h`` on the translation along the unit direction ``along`` (2,),
+    the heading and the other direction marginalised out."""
+    cov = np.linalg.inv(h + 1e-9 * np.eye(3))[:2, :2]
+    return 1.0 / float(along @ cov @ along)
+
+
+def chord_pairs(dist: np.ndarray, p: LidarScaleParams) -> np.ndarray:
+    """(N, 2) keyframe index pairs (k, m), ``chord`` m of path apart, one every
+    ``spacing`` m of path."""
+    if dist.size == 0 or dist[-1] <= p.chord:
+        return np.zeros((0, 2), dtype=np.int64)
+    k = np.unique(np.searchsorted(dist, np.arange(0.0, dist[-1] - p.chord, p.spacing)))
+    m = np.searchsorted(dist, dist[k] + p.chord)
+    ok = m < dist.size
+    return np.column_stack([k[ok], m[ok]]).astype(np.int64)
+
+
+def robust_ratio(along: np.ndarray, odo: np.ndarray, info: np.ndarray) -> float:
+    """The ratio ``along / odo`` over pairs, weighted by ``info`` (capped by the caller),
+    as an M-estimate (Cauchy, scale from the median absolute deviation) from the weighted
+    median: a pair that matched the wrong corner does not move it."""
+    ratio = along / odo
+    w0 = info * odo**2  # a pair's information on the ratio
+    order = np.argsort(ratio)
+    cum = np.cumsum(w0[order])
+    est = float(ratio[order][np.searchsorted(cum, cum[-1] / 2.0)])
+    mad = float(np.median(np.abs(ratio - est))) * 1.4826
+    scale = max(mad, 1e-5)
+    for _ in range(10):
+        w = w0 / (1.0 + ((ratio - est) / (2.385 * scale)) ** 2)
+        est = float(w @ ratio / w.sum())
+    return est
+
+
+def lidar_scale(
+    odometry: np.ndarray,
+    t_s: np.ndarray,
+    bias: float,
+    points: Sequence[np.ndarray],
+    p: LidarScaleParams,
+) -> LidarScale:
+    """The odometry's (K, 3) distance scale from the keyframes' scans ``points`` (K lists
+    of (P, 2)); ``bias`` (rad/s) is the gyro's, already fitted, ``t_s`` (K,) s the
+    keyframes' stamps."""
+    base = calibrated_odometry(odometry, t_s, 1.0, bias)
+    dist = travelled(base)
+    pairs = chord_pairs(dist, p)
+    out = LidarScale(None, pairs=int(pairs.shape[0]))
+    scale = 1.0
+    for _ in range(p.rounds + 1):
+        placed = base if scale == 1.0 else calibrated_odometry(odometry, t_s, scale, bias)
+        along, odo, info, kept = [], [], [], []
+        for k, m in pairs.tolist():
+            z_odo = se2.between(placed[k], placed[m])
+            length = float(np.hypot(z_odo[0], z_odo[1]))
+            u = z_odo[:2] / length
+            got = _pair(placed, points, dist, k, m, z_odo, u, p)
+            if got is None:
+                continue
+            z, h = got
+            a_info = _along_information(h, u)
+            if a_info < p.min_information:
+                continue
+            along.append(float(u @ z[:2]))
+            odo.append(length / scale)  # the uncalibrated odometry's chord
+            info.append(min(a_info, p.max_information))
+            kept.append((k, m))
+        out.informative = len(kept)
+        if len(kept) < p.min_pairs:
+            return LidarScale(None, out.pairs, len(kept), out.rounds)
+        scale = robust_ratio(np.array(along), np.array(odo), np.array(info))
+        out.rounds.append(scale)
+        best = np.argsort(-np.array(info), kind="stable")[: p.round_pairs]
+        pairs = np.array(kept, dtype=np.int64)[np.sort(best)]  # these see along the path
+    out.scale = scale
+    return out
+
+
+def _pair(
+    placed: np.ndarray,
+    points: Sequence[np.ndarray],
+    dist: np.ndarray,
+    k: int,
+    m: int,
+    guess: np.ndarray,
+    along: np.ndarray,
+    p: LidarScaleParams,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    near_k = np.nonzero(np.abs(dist - dist[k]) <= p.half)[0].tolist()
+    near_m = np.nonzero(np.abs(dist - dist[m]) <= p.half)[0].tolist()
+    dst = local_cloud(placed, points, near_k, k, p.cell)
+    src = local_cloud(placed, points, near_m, m, p.cell)
+    if dst.shape[0] < p.min_points or src.shape[0] < p.min_points:
+        return None
+    dst, src = _thinned(dst, p.max_points), _thinned(src, p.max_points)
+    return register(src, dst, guess, p, along)
+
+
+def _thinned(cloud: np.ndarray, n: int) -> np.ndarray:
+    if cloud.shape[0] <= n:
+        return cloud
+    return cloud[np.linspace(0, cloud.shape[0] - 1, n).astype(np.int64)]
