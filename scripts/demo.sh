@@ -14,26 +14,52 @@ KEY=${KEY%%,*}
 HOST=${SLAM_BIND:-127.0.0.1}
 [ "$HOST" = 0.0.0.0 ] && HOST=127.0.0.1
 PAGE="http://$HOST:${SLAM_PORT:-8000}/ui/"
-mkdir -p "$OUT"
 
-# Machines that cannot pull from a registry build stand-ins for the base images first.
-if [ -z "${PYTHON_IMAGE:-}" ] && ! docker image inspect python:3.11-slim-bookworm >/dev/null 2>&1 \
+# Machines like the ones in ../shared/DOCKER.md (no engine running, no Compose v2, no
+# container registry) get all three from scripts/docker_env.sh, as root; elsewhere say what
+# is missing. Variables the user set (PYTHON_IMAGE, REDIS_IMAGE) win over its stand-ins.
+missing=""
+if ! engine=$(docker info 2>&1 >/dev/null); then
+    missing="the Docker engine is not answering (docker info: ${engine##*$'\n'})"
+elif ! docker compose version >/dev/null 2>&1; then
+    missing="Docker Compose v2 is not installed (docker compose version)"
+elif [ -z "${PYTHON_IMAGE:-}" ] && ! docker image inspect python:3.11-slim-bookworm >/dev/null 2>&1 \
     && ! timeout 60 docker pull -q python:3.11-slim-bookworm >/dev/null 2>&1; then
-    echo "== no registry access: building local base images (scripts/docker_env.sh)"
-    while IFS= read -r line; do export "${line?}"; done < <(bash scripts/docker_env.sh)
+    missing="no container registry answers (docker pull python:3.11-slim-bookworm)"
+fi
+if [ -n "$missing" ]; then
+    if [ "$(id -u)" != 0 ]; then
+        echo "demo.sh: error: $missing; start or install Docker with Compose v2, or run this as root to let scripts/docker_env.sh set it up" >&2
+        exit 1
+    fi
+    echo "== $missing: setting up Docker and local base images (scripts/docker_env.sh)"
+    images=$(bash scripts/docker_env.sh)
+    while IFS='=' read -r name value; do
+        [ -n "${!name:-}" ] || export "$name=$value"
+    done <<<"$images"
 fi
 
+mkdir -p "$OUT"
 echo "== starting the stack"
 docker compose up -d --build --wait
+echo "== the stack is up after ${SECONDS} s"
 
-echo "== generating a ${DURATION} s drive with stereo images and submitting it"
+# Inside the image: the generator's stage lines (its JSON report stays in the drive's
+# synth.json), then the job's progress, then the errors against the ground truth.
+echo "== generating a ${DURATION} s drive with stereo images (the first pair waits about a minute for numba to compile the renderer)"
 docker compose run --rm -T --no-deps --user "$(id -u):$(id -g)" \
     -e NUMBA_CACHE_DIR=/tmp/numba -e MPLCONFIGDIR=/tmp/mpl -e HOME=/tmp \
     -v "$OUT:/out" --entrypoint /bin/sh api -c "
     set -e
-    slam synth /tmp/demo-drive --duration $DURATION --seed 3
+    t0=\$(date +%s)
+    { slam synth /tmp/demo-drive --duration $DURATION --seed 3 || touch /tmp/synth-failed; } \\
+        | grep --line-buffered '^synth:' || true
+    [ ! -e /tmp/synth-failed ]
+    echo \"== generated in \$((\$(date +%s) - t0)) s; submitting it and following the job\"
+    t0=\$(date +%s)
     SUBMITTED=\$(slam submit /tmp/demo-drive --server http://api:8000 --key '$KEY' --wait --out /out)
     JOB=\$(printf '%s\\n' \"\$SUBMITTED\" | tail -n 1)
+    echo \"== uploaded, run and downloaded in \$((\$(date +%s) - t0)) s\"
     echo '== trajectory error of SLAM against the ground truth'
     slam eval /out/trajectory.tum /tmp/demo-drive/ground_truth.tum
     echo '== ... and of dead reckoning'
@@ -42,4 +68,4 @@ docker compose run --rm -T --no-deps --user "$(id -u):$(id -g)" \
 "
 echo "== artefacts in $OUT:"
 ls -1 "$OUT"
-echo "== web page: $PAGE (upload, run, watch and inspect jobs in a browser)"
+echo "== web page: $PAGE (upload, run, watch and inspect jobs in a browser); ${SECONDS} s in all"
