@@ -20,13 +20,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
 from typing import Any
 
 from bench_slam import ensure_drive, matrix_config
+from child import run_json_child
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -75,16 +75,9 @@ print(json.dumps({
 
 def run_child(drive: Path, params: dict[str, Any]) -> dict[str, Any]:
     env = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
-    proc = subprocess.run(
-        [sys.executable, "-c", CHILD, str(drive), json.dumps(params)],
-        capture_output=True,
-        text=True,
-        env=env,
-        check=False,
+    return run_json_child(
+        CHILD, [str(drive), json.dumps(params)], f"run on {drive} failed", env=env
     )
-    if proc.returncode != 0:
-        raise SystemExit(f"run on {drive} failed:\n{proc.stderr[-3000:]}")
-    return dict(json.loads(proc.stdout.strip().splitlines()[-1]))
 
 
 def load() -> str:

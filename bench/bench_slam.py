@@ -30,6 +30,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from child import run_json_child
+
 from slam_core.synth import SynthConfig
 from slam_core.synth.config import WORLDS
 
@@ -87,16 +89,9 @@ def run_one(dataset: Path, overrides: dict[str, Any]) -> dict[str, Any]:
         "                                       ('dead_reckoning', 'dead_reckoning.tum'))}\n"
         "print(json.dumps(s))\n"
     )
-    proc = subprocess.run(
-        [sys.executable, "-c", code, str(dataset), json.dumps(overrides)],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        check=False,
+    s = run_json_child(
+        code, [str(dataset), json.dumps(overrides)], f"run failed ({overrides})", cwd=ROOT
     )
-    if proc.returncode != 0:
-        raise RuntimeError(f"run failed ({overrides}):\n{proc.stderr[-3000:]}")
-    s = json.loads(proc.stdout.strip().splitlines()[-1])
     stages = s["timings_s"]["engine_stages"]
     te = s.get("trajectory_error", {})
     return {

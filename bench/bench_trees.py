@@ -19,28 +19,20 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 from pathlib import Path
 from typing import Any
 
 from bench_search import CHILD
+from child import run_json_child
 from paper_reference import PaperSettings, run_paper_method
 
 
 def run_tree(tree: Path, drive: Path) -> dict[str, Any]:
     env = {**os.environ, "PYTHONPATH": str(tree)}
-    proc = subprocess.run(
-        [sys.executable, "-c", CHILD, str(drive), json.dumps({})],
-        capture_output=True,
-        text=True,
-        env=env,
-        cwd=tree,
-        check=False,
+    return run_json_child(
+        CHILD, [str(drive), json.dumps({})], f"{tree} on {drive} failed", cwd=tree, env=env
     )
-    if proc.returncode != 0:
-        raise SystemExit(f"{tree} on {drive} failed:\n{proc.stderr[-3000:]}")
-    return dict(json.loads(proc.stdout.strip().splitlines()[-1]))
 
 
 def load() -> str:
