@@ -96,20 +96,24 @@ def field_window(
     mask = np.empty((max(iy1 - iy0, 1), max(ix1 - ix0, 1)), dtype=np.uint8)
     if occupied_window(shift, table, ty0, tx0, pool, ix0, iy0, mask) == 0:
         return FieldWindow(np.zeros(mask.shape, dtype=np.float32), ix0, iy0)
-    dist = cv2.distanceTransform(mask, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    dist = cv2.distanceTransform(mask, cv2.DIST_L2, cv2.DIST_MASK_PRECISE).ravel()
+    # Beyond 4 sigma the field is < 3e-4: write exact zeros there (cheaper, and the sum
+    # of a far-off scan is 0, not rounding noise).
+    cut = np.float32(4.0 * sigma / resolution)
     # OpenCV's square root of the exact squared distance differs by an ulp from process to
     # process (its SIMD path depends on where its buffers land; seen on 14 of 896 windows
     # of a CARMEN back end), which broke the same-bytes rule. The squared distance between
-    # cell centres is an integer: round it and take numpy's correctly rounded square root.
-    dist = np.sqrt(np.rint(np.square(dist, dtype=np.float64))).astype(np.float32)
-    # Beyond 4 sigma the field is < 3e-4: write exact zeros there (cheaper, and the sum
-    # of a far-off scan is 0, not rounding noise).
+    # cell centres is an integer: round it and take numpy's correctly rounded square root,
+    # on the cells that can be within the cutoff (one cell of margin: a cell OpenCV puts
+    # at cut + 1 or more has an integer squared distance above cut^2).
+    cells = np.flatnonzero(dist < cut + np.float32(1.0))
+    d = np.sqrt(np.rint(np.square(dist[cells], dtype=np.float64))).astype(np.float32)
+    near = d < cut
+    d = d[near]
     scale = np.float32(-0.5 * (resolution / sigma) ** 2)
-    near = dist < np.float32(4.0 * sigma / resolution)
-    field = np.zeros(mask.shape, dtype=np.float32)
-    d = dist[near]
-    field[near] = np.exp(scale * d * d)
-    return FieldWindow(field, ix0, iy0)
+    field = np.zeros(mask.size, dtype=np.float32)
+    field[cells[near]] = np.exp(scale * d * d)
+    return FieldWindow(field.reshape(mask.shape), ix0, iy0)
 
 
 # Over 80 lines on purpose: one compiled loop nest; split, numba would call per point.
