@@ -22,6 +22,7 @@ Poses (K, 3) [x, y, yaw] world, m and rad; points (P, 2) in the vehicle frame, m
 from __future__ import annotations
 
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -48,7 +49,7 @@ class LidarScaleParams:
     reach: tuple[float, ...] = (1.0, 0.5, 0.3)  # correspondence distance ...
     reach_iterations: int = 3  # ... each for this many iterations, the last until done
     iterations: int = 30
-    tolerance: float = 1e-5  # m and rad: the last step's size that ends the registration
+    tolerance: float = 1e-4  # m and rad: the last step's size that ends the registration
     cauchy: float = 0.05  # residual scale of the robust weights
     min_matches: int = 30
     # Information along the path (sum of weighted squared normal components, i.e. the
@@ -58,12 +59,16 @@ class LidarScaleParams:
     min_pairs: int = 10  # fewer informative pairs: no measurement
     rounds: int = 2  # clouds rebuilt with the estimate, informative pairs registered again
     round_pairs: int = 200  # ... at most this many, the most informative
+    # Pairs registered on this many threads (KD-tree queries and most array work release
+    # the GIL); the result does not depend on it.
+    threads: int = 2
 
 
 @dataclass
 class LidarScale:
     """What the measurement found: the scale (``None`` with fewer than ``min_pairs``
-    informative pairs), the pairs tried and informative, and each round's estimate."""
+    informative pairs), the pairs tried and how many of them saw along the path, and each
+    round's estimate."""
 
     scale: float | None
     pairs: int = 0
@@ -185,33 +190,59 @@ def lidar_scale(
     pairs = chord_pairs(dist, p)
     out = LidarScale(None, pairs=int(pairs.shape[0]))
     scale = 1.0
-    for _ in range(p.rounds + 1):
-        placed = base if scale == 1.0 else calibrated_odometry(odometry, t_s, scale, bias)
-        along, odo, info, kept = [], [], [], []
-        for k, m in pairs.tolist():
-            z_odo = se2.between(placed[k], placed[m])
-            length = float(np.hypot(z_odo[0], z_odo[1]))
-            u = z_odo[:2] / length
-            got = _pair(placed, points, dist, k, m, z_odo, u, p)
-            if got is None:
-                continue
-            z, h = got
-            a_info = _along_information(h, u)
-            if a_info < p.min_information:
-                continue
-            along.append(float(u @ z[:2]))
-            odo.append(length / scale)  # the uncalibrated odometry's chord
-            info.append(min(a_info, p.max_information))
-            kept.append((k, m))
-        out.informative = len(kept)
-        if len(kept) < p.min_pairs:
-            return LidarScale(None, out.pairs, len(kept), out.rounds)
-        scale = robust_ratio(np.array(along), np.array(odo), np.array(info))
-        out.rounds.append(scale)
-        best = np.argsort(-np.array(info), kind="stable")[: p.round_pairs]
-        pairs = np.array(kept, dtype=np.int64)[np.sort(best)]  # these see along the path
+    with ThreadPoolExecutor(max(1, p.threads)) as pool:
+        for _ in range(p.rounds + 1):
+            placed = base if scale == 1.0 else calibrated_odometry(odometry, t_s, scale, bias)
+
+            def measure(km: tuple[int, int], placed: np.ndarray = placed) -> _Chord | None:
+                return _measure(placed, points, dist, km[0], km[1], p)
+
+            todo = [(int(k), int(m)) for k, m in pairs]
+            chords = list(pool.map(measure, todo))
+            kept = [(km, c) for km, c in zip(todo, chords, strict=True) if c is not None]
+            if not out.rounds:
+                out.informative = len(kept)
+            if len(kept) < p.min_pairs:
+                return LidarScale(None, out.pairs, out.informative, out.rounds)
+            along, info = np.array([c.along for _, c in kept]), np.array([c.info for _, c in kept])
+            odo = np.array([c.length for _, c in kept]) / scale  # the uncalibrated odometry's
+            scale = robust_ratio(along, odo, info)
+            out.rounds.append(scale)
+            best = np.argsort(-info, kind="stable")[: p.round_pairs]
+            pairs = np.array([km for km, _ in kept], dtype=np.int64)[np.sort(best)]
     out.scale = scale
     return out
+
+
+@dataclass(frozen=True)
+class _Chord:
+    along: float  # the registration's displacement along the odometry's chord (m)
+    length: float  # the odometry's chord, as placed (m)
+    info: float  # the registration's information along it, capped
+
+
+def _measure(
+    placed: np.ndarray,
+    points: Sequence[np.ndarray],
+    dist: np.ndarray,
+    k: int,
+    m: int,
+    p: LidarScaleParams,
+) -> _Chord | None:
+    """Pair (k, m) registered, if it sees along the path."""
+    z_odo = se2.between(placed[k], placed[m])
+    length = float(np.hypot(z_odo[0], z_odo[1]))
+    if length <= 0.0:
+        return None
+    u = z_odo[:2] / length
+    got = _pair(placed, points, dist, k, m, z_odo, u, p)
+    if got is None:
+        return None
+    z, h = got
+    info = _along_information(h, u)
+    if info < p.min_information:
+        return None
+    return _Chord(float(u @ z[:2]), length, min(info, p.max_information))
 
 
 def _pair(

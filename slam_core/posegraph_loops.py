@@ -109,10 +109,6 @@ class BackendParams:
     # slam_core.lidar_scale), where enough pairs see along the path
     lidar_scale: bool = False
     lidar: LidarScaleParams = field(default_factory=LidarScaleParams)
-    # The gyro's bias fitted again to the loop-closed graph (whose loops hold the heading
-    # better than the filter's map), the chain re-integrated and the graph solved again,
-    # this many times.
-    recalibrate: int = 0
     seq_edges: bool = True  # chain the filter's steps (without: odometry and loops only)
     # --- uncertainty along the chain (gating) ------------------------------------------
     chain_q_xy: float = 0.05**2  # m^2 per metre of path
@@ -210,7 +206,6 @@ class BackendParams:
 GOOD_GYRO: dict[str, object] = {
     "odo_calibrate": True,
     "lidar_scale": True,
-    "recalibrate": 3,
     "seq_edges": False,
     "odo_sigma_xy": 0.003,
     "odo_frac": 0.005,
@@ -609,7 +604,6 @@ def optimise_keyframes(
     dist = travelled(x)  # path is measured on the filter's poses, fixed over rounds
     calibration = None
     measured: LidarScale | None = None
-    raw = odometry
     if odometry is not None and p.odo_calibrate:
         if t_s is None:
             raise GeometryError("odometry calibration needs the keyframes' stamps")
@@ -619,8 +613,7 @@ def optimise_keyframes(
             if measured.scale is not None:
                 calibration = (measured.scale, calibration[1])
         odometry = calibrated_odometry(odometry, t_s, *calibration)
-    first = scans.at(x)
-    base = sequential_edges(first, p, odometry)
+    base = sequential_edges(scans.at(x), p, odometry)
     stats = LoopStats()
     loops: list[Loop] = []
     tested: set[tuple[int, int]] = set()
@@ -645,13 +638,6 @@ def optimise_keyframes(
         for phi in (*p.dcs_anneal, p.dcs_phi):
             x = pg.solve(x, edges, phi)
     stats.accepted = len(loops)
-    if calibration is not None and loops and raw is not None and t_s is not None:
-        for _ in range(p.recalibrate):
-            _, bias = odometry_calibration(raw, x, t_s, p.calibration_chord)
-            calibration = (calibration[0], bias)
-            base = sequential_edges(first, p, calibrated_odometry(raw, t_s, *calibration))
-            edges = _with_loops(base, loops)
-            x = pg.solve(x, edges, p.dcs_phi)
     if calibration is not None and not loops:
         # no loop was solved: the calibrated chain alone
         edges = base
