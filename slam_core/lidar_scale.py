@@ -255,14 +255,23 @@ def _pair(
     along: np.ndarray,
     p: LidarScaleParams,
 ) -> tuple[np.ndarray, np.ndarray] | None:
-    near_k = np.nonzero(np.abs(dist - dist[k]) <= p.half)[0].tolist()
-    near_m = np.nonzero(np.abs(dist - dist[m]) <= p.half)[0].tolist()
-    dst = local_cloud(placed, points, near_k, k, p.cell)
-    src = local_cloud(placed, points, near_m, m, p.cell)
-    if dst.shape[0] < p.min_points or src.shape[0] < p.min_points:
+    dst, src = cloud_around(placed, points, dist, k, p), cloud_around(placed, points, dist, m, p)
+    if dst is None or src is None:
         return None
-    dst, src = _thinned(dst, p.max_points), _thinned(src, p.max_points)
     return register(src, dst, guess, p, along)
+
+
+def cloud_around(
+    placed: np.ndarray, points: Sequence[np.ndarray], dist: np.ndarray, k: int, p: LidarScaleParams
+) -> np.ndarray | None:
+    """The scans within ``half`` m of path of keyframe ``k`` placed by ``placed`` (K, 3), in
+    ``k``'s frame, one point per ``cell``, at most ``max_points``; ``None`` below
+    ``min_points``."""
+    near = np.nonzero(np.abs(dist - dist[k]) <= p.half)[0].tolist()
+    cloud = local_cloud(placed, points, near, k, p.cell)
+    if cloud.shape[0] < p.min_points:
+        return None
+    return _thinned(cloud, p.max_points)
 
 
 def _thinned(cloud: np.ndarray, n: int) -> np.ndarray:

@@ -63,9 +63,10 @@ PROFILES: dict[str, dict[str, Any]] = {"car": {}, "indoor": INDOOR}
 # m, worst 13.4 -> 2.05 m, cells worse than dead reckoning 15 -> 1. Without the heading
 # prior they lose on suburb and mixed, and the prior itself fails a gyro of 400-800 deg/h
 # (tests/test_engine.py), hence only for a gyro measured to be good. With such a gyro the
-# back end chains the odometry calibrated to the filter (distance scale, gyro bias), and
-# loop closure is better than the filter alone on all 24 cells (session 5: mean 0.92 ->
-# 0.46 m, worst 2.27 -> 1.04 m, worst raw 3.50 -> 1.37 m; the 1160 s drive 0.41 -> 0.05 m).
+# back end chains the odometry calibrated by the lidar (distance scale) and the filter
+# (gyro bias), and loop closure is better than the filter alone on all 24 cells (session
+# 6: mean 0.92 -> 0.08 m, worst 2.27 -> 0.45 m, worst raw 3.50 -> 0.83 m, 21 cells within
+# 0.1 of dead reckoning; the 1160 s drive 0.41 -> 0.04 m).
 CAR_GOOD_GYRO: dict[str, Any] = {
     "free_stop": 0.4,
     "noise_xy_frac": 0.0,
