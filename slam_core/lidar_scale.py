@@ -57,8 +57,8 @@ class LidarScaleParams:
     min_information: float = 3.0
     max_information: float = 100.0  # cap on a pair's weight: no one corner decides
     min_pairs: int = 10  # fewer informative pairs: no measurement
-    rounds: int = 2  # clouds rebuilt with the estimate, informative pairs registered again
-    round_pairs: int = 200  # ... at most this many, the most informative
+    round_pairs: int = 200  # the pairs registered in full: the most informative
+    rounds: int = 2  # clouds rebuilt with the estimate and these registered again
     # Pairs registered on this many threads (KD-tree queries and most array work release
     # the GIL); the result does not depend on it.
     threads: int = 2
@@ -103,14 +103,16 @@ def register(
     guess: np.ndarray,
     p: LidarScaleParams,
     along: np.ndarray | None = None,
+    screen: bool = False,
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """The pose (3,) of ``src``'s frame in ``dst``'s by point-to-line ICP from ``guess``,
     and its information (3, 3) (Gauss-Newton, robust weights); ``None`` when fewer than
     ``min_matches`` points find a partner, or, given the unit direction ``along`` (2,),
     when the first iteration's information along it is already below ``min_information``
     (it only falls as the correspondence distance shrinks; most pairs of a featureless
-    street end there). Normals are the source's: its cloud is the nearer view of the
-    surfaces both see, so the denser."""
+    street end there); with ``screen`` only that first iteration (the guess and its
+    information). Normals are the source's: its cloud is the nearer view of the surfaces
+    both see, so the denser."""
     tree = cKDTree(dst)
     normals, ok = line_normals(src, cKDTree(src), p)
     x = np.asarray(guess, dtype=np.float64).copy()
@@ -133,6 +135,8 @@ def register(
         h = (jac * w[:, None]).T @ jac
         if it == 0 and along is not None and _along_information(h, along) < p.min_information:
             return None
+        if screen:
+            return x, h
         step = -np.linalg.solve(h + 1e-9 * np.eye(3), (jac * w[:, None]).T @ r)
         x += step
         if it >= p.reach_iterations * len(p.reach) - 1 and np.abs(step).max() < p.tolerance:
@@ -191,25 +195,30 @@ def lidar_scale(
     out = LidarScale(None, pairs=int(pairs.shape[0]))
     scale = 1.0
     with ThreadPoolExecutor(max(1, p.threads)) as pool:
-        for _ in range(p.rounds + 1):
-            placed = base if scale == 1.0 else calibrated_odometry(odometry, t_s, scale, bias)
 
-            def measure(km: tuple[int, int], placed: np.ndarray = placed) -> _Chord | None:
-                return _measure(placed, points, dist, km[0], km[1], p)
+        def measured(placed: np.ndarray, screen: bool) -> list[tuple[tuple[int, int], _Chord]]:
+            def one(km: tuple[int, int]) -> _Chord | None:
+                return _measure(placed, points, dist, km[0], km[1], p, screen)
 
             todo = [(int(k), int(m)) for k, m in pairs]
-            chords = list(pool.map(measure, todo))
-            kept = [(km, c) for km, c in zip(todo, chords, strict=True) if c is not None]
-            if not out.rounds:
-                out.informative = len(kept)
+            chords = pool.map(one, todo)
+            return [(km, c) for km, c in zip(todo, chords, strict=True) if c is not None]
+
+        # the pairs that see along the path, by their information at the guess; the most
+        # informative registered in full, with the clouds placed by each estimate
+        kept = measured(base, screen=True)
+        out.informative = len(kept)
+        best = np.argsort(-np.array([c.info for _, c in kept]), kind="stable")[: p.round_pairs]
+        pairs = np.array([km for km, _ in kept], dtype=np.int64).reshape(-1, 2)[np.sort(best)]
+        for _ in range(p.rounds + 1):
+            placed = base if scale == 1.0 else calibrated_odometry(odometry, t_s, scale, bias)
+            kept = measured(placed, screen=False)
             if len(kept) < p.min_pairs:
                 return LidarScale(None, out.pairs, out.informative, out.rounds)
             along, info = np.array([c.along for _, c in kept]), np.array([c.info for _, c in kept])
             odo = np.array([c.length for _, c in kept]) / scale  # the uncalibrated odometry's
             scale = robust_ratio(along, odo, info)
             out.rounds.append(scale)
-            best = np.argsort(-info, kind="stable")[: p.round_pairs]
-            pairs = np.array([km for km, _ in kept], dtype=np.int64)[np.sort(best)]
     out.scale = scale
     return out
 
@@ -228,14 +237,16 @@ def _measure(
     k: int,
     m: int,
     p: LidarScaleParams,
+    screen: bool = False,
 ) -> _Chord | None:
-    """Pair (k, m) registered, if it sees along the path."""
+    """Pair (k, m) registered (``screen``: its first iteration only), if it sees along
+    the path."""
     z_odo = se2.between(placed[k], placed[m])
     length = float(np.hypot(z_odo[0], z_odo[1]))
     if length <= 0.0:
         return None
     u = z_odo[:2] / length
-    got = _pair(placed, points, dist, k, m, z_odo, u, p)
+    got = _pair(placed, points, dist, k, m, z_odo, u, p, screen)
     if got is None:
         return None
     z, h = got
@@ -254,11 +265,12 @@ def _pair(
     guess: np.ndarray,
     along: np.ndarray,
     p: LidarScaleParams,
+    screen: bool,
 ) -> tuple[np.ndarray, np.ndarray] | None:
     dst, src = cloud_around(placed, points, dist, k, p), cloud_around(placed, points, dist, m, p)
     if dst is None or src is None:
         return None
-    return register(src, dst, guess, p, along)
+    return register(src, dst, guess, p, along, screen)
 
 
 def cloud_around(
