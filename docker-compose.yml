@@ -66,7 +66,12 @@ services:
     image: ${SLAM_IMAGE:-slam-service:latest}
     command: ["/opt/venv/bin/celery", "-A", "worker.app", "worker", "--loglevel=INFO",
               "--concurrency=${SLAM_WORKER_CONCURRENCY:-1}", "-Q", "slam", "-n", "worker@%h"]
-    environment: *slam-env
+    environment:
+      <<: *slam-env
+      # The worker's main process touches this file every 5 s while it is connected to
+      # Redis, and removes it when it stops (worker/liveness.py).
+      SLAM_LIVENESS_FILE: /tmp/slam-worker.alive
+      SLAM_LIVENESS_INTERVAL_S: "5"
     volumes:
       - storage:/data
     depends_on:
@@ -74,12 +79,15 @@ services:
         condition: service_healthy
       api:
         condition: service_started
+    # Healthy while the liveness file is under 30 s old: a shell test, no Python started
+    # (`celery inspect ping` cost 5.5 s of CPU per check). Unhealthy about 40 s after the
+    # main process hangs or loses Redis.
     healthcheck:
-      test: ["CMD-SHELL", "/opt/venv/bin/celery -A worker.app inspect ping -d worker@$$HOSTNAME --timeout 5 | grep -q pong"]
-      interval: 10s
-      timeout: 15s
-      retries: 30
-      start_period: 15s
+      test: ["CMD-SHELL", "f=$$SLAM_LIVENESS_FILE; [ -f \"$$f\" ] && [ $$(($$(date +%s) - $$(stat -c %Y \"$$f\"))) -lt 30 ]"]
+      interval: 3s
+      timeout: 3s
+      retries: 3
+      start_period: 60s
     stop_grace_period: 30s
     restart: unless-stopped
 

@@ -115,6 +115,17 @@ class Settings(BaseSettings):
         ),
     )
     queue_name: str = Field(default="slam", description="Celery queue of the chunk tasks.")
+    liveness_file: Path | None = Field(
+        default=None,
+        description=(
+            "A worker's main process touches this file while it is connected to the broker "
+            "and removes it when it stops (worker/liveness.py); its age is the compose "
+            "healthcheck. Unset: no file."
+        ),
+    )
+    liveness_interval_s: float = Field(
+        default=5.0, gt=0, description="How often the worker touches its liveness file."
+    )
     texture_part_pairs: int = Field(
         default=25, gt=0, description="Stereo pairs per texture part (parts run in parallel)."
     )

@@ -19,6 +19,7 @@ from service.queue import TaskQueue, celery_config
 from service.settings import Settings, get_settings
 from service.storage import Storage
 from worker.context import WorkerContext
+from worker.liveness import LivenessFile
 from worker.sweeper import Sweeper
 
 
@@ -34,6 +35,7 @@ def make_celery(settings: Settings) -> Celery:
         worker_send_task_events=False,
         worker_hijack_root_logger=False,
     )
+    app.steps["consumer"].add(LivenessFile)
     return app
 
 
