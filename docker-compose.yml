@@ -80,8 +80,8 @@ services:
       api:
         condition: service_started
     # Healthy while the liveness file is under 30 s old: a shell test, no Python started
-    # (`celery inspect ping` cost 5.5 s of CPU per check). Unhealthy about 40 s after the
-    # main process hangs or loses Redis.
+    # (`celery inspect ping` cost 5.5 s of CPU per check). Unhealthy about 35 s after the
+    # main process hangs (the file goes stale), about 10 s after it loses Redis (removed).
     healthcheck:
       test: ["CMD-SHELL", "f=$$SLAM_LIVENESS_FILE; [ -f \"$$f\" ] && [ $$(($$(date +%s) - $$(stat -c %Y \"$$f\"))) -lt 30 ]"]
       interval: 3s
