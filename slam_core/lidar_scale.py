@@ -29,7 +29,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from slam_core import se2
-from slam_core.posegraph_match import local_cloud
+from slam_core.posegraph_match import path_cloud
 from slam_core.posegraph_odometry import calibrated_odometry, travelled
 
 
@@ -279,14 +279,5 @@ def cloud_around(
     """The scans within ``half`` m of path of keyframe ``k`` placed by ``placed`` (K, 3), in
     ``k``'s frame, one point per ``cell``, at most ``max_points``; ``None`` below
     ``min_points``."""
-    near = np.nonzero(np.abs(dist - dist[k]) <= p.half)[0].tolist()
-    cloud = local_cloud(placed, points, near, k, p.cell)
-    if cloud.shape[0] < p.min_points:
-        return None
-    return _thinned(cloud, p.max_points)
-
-
-def _thinned(cloud: np.ndarray, n: int) -> np.ndarray:
-    if cloud.shape[0] <= n:
-        return cloud
-    return cloud[np.linspace(0, cloud.shape[0] - 1, n).astype(np.int64)]
+    cloud = path_cloud(placed, points, dist, k, p.half, p.cell, p.max_points)
+    return None if cloud.shape[0] < p.min_points else cloud  # max_points > min_points

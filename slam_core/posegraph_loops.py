@@ -64,9 +64,9 @@ from slam_core.posegraph_match import (
     build_grid,
     correlate,
     field_of,
-    local_cloud,
     match,
     match_covariance,
+    path_cloud,
 )
 from slam_core.posegraph_odometry import calibrated_odometry, odometry_calibration, travelled
 
@@ -486,11 +486,8 @@ def loop_candidates(
 def _query_cloud(
     poses: np.ndarray, points: Sequence[np.ndarray], dist: np.ndarray, i: int, p: BackendParams
 ) -> np.ndarray:
-    nodes = np.nonzero(np.abs(dist - dist[i]) <= p.query_half)[0].tolist()
-    cloud = local_cloud(poses, points, nodes, i, p.coarse_resolution / 2.0)
-    if cloud.shape[0] > p.query_points:  # evenly thinned, deterministic
-        cloud = cloud[np.linspace(0, cloud.shape[0] - 1, p.query_points).astype(np.int64)]
-    return cloud
+    cell = p.coarse_resolution / 2.0
+    return path_cloud(poses, points, dist, i, p.query_half, cell, p.query_points)
 
 
 def verify_match(

@@ -251,6 +251,24 @@ def local_cloud(
     return np.ascontiguousarray(local[np.sort(first)])
 
 
+def path_cloud(
+    poses: np.ndarray,
+    points: Sequence[np.ndarray],
+    dist: np.ndarray,
+    centre: int,
+    half: float,
+    cell: float,
+    max_points: int,
+) -> np.ndarray:
+    """``local_cloud`` of the keyframes within ``half`` m of path (``dist`` (K,)) of node
+    ``centre``, evenly thinned (deterministically) to at most ``max_points``."""
+    nodes = np.nonzero(np.abs(dist - dist[centre]) <= half)[0].tolist()
+    cloud = local_cloud(poses, points, nodes, centre, cell)
+    if cloud.shape[0] > max_points:
+        cloud = cloud[np.linspace(0, cloud.shape[0] - 1, max_points).astype(np.int64)]
+    return cloud
+
+
 def match(
     coarse: likelihood.FieldWindow,
     fine: likelihood.FieldWindow,
