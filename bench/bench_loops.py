@@ -142,6 +142,7 @@ def cmd_backend(args: argparse.Namespace, cells: list[tuple[str, float, int]]) -
             "active": c.graph.n_active,
             "calibration": calibration_stats(c.graph.calibration),
             "lidar": None if c.graph.lidar is None else c.graph.lidar.as_dict(),
+            "bias": None if c.graph.bias is None else c.graph.bias.as_dict(),
             "loop_err_max": float(errs.max()) if errs.size else None,
             "loop_err_p90": float(np.percentile(errs, 90)) if errs.size else None,
             "false_0_5m": int((errs > 0.5).sum()),
@@ -174,6 +175,12 @@ def line(r: dict[str, Any]) -> str:
             f"  scale {c['odometry_scale']:.4f} gyro {c['gyro_bias_deg_h']:+.1f} deg/h (wheels "
             f"{d['left_wheel_error_pct']:+.2f}/{d['right_wheel_error_pct']:+.2f} %, gyro "
             f"{d['gyro_bias_deg_h']:+.1f})"
+        )
+    if r["bias"]:
+        b = r["bias"]
+        cal += (
+            f"  bias check: profile {b['gyro_bias_profiled_deg_h']:+.1f} deg/h, cost "
+            f"{b['gyro_bias_cost_difference']:.1f}{' REPLACED' if b['gyro_bias_replaced'] else ''}"
         )
     return (
         f"{r['world']:<6} {r['hz']:>3g} Hz s{r['seed']}  DR {r['dr'][0]:5.2f}  filter "

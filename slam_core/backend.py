@@ -21,6 +21,7 @@ import numpy as np
 from slam_core.config import RunParams
 from slam_core.engine import SlamEngine
 from slam_core.grid import TiledGrid
+from slam_core.posegraph_bias import still_heading_noise
 from slam_core.posegraph_loops import (
     GOOD_GYRO,
     BackendParams,
@@ -93,6 +94,7 @@ def correct(engine: SlamEngine, params: RunParams, bp: BackendParams | None = No
         bp,
         odometry[key],
         trajectory.t_ns[key].astype(np.float64) * 1e-9,
+        still_heading_noise(trajectory.t_ns, odometry, bp.bias.min_still_s),
     )
     solved = time.perf_counter()
     corrected = carry(poses, key, graph.poses)
@@ -146,6 +148,7 @@ def final_result(engine: SlamEngine, params: RunParams) -> RunResult:
             "loops_active": c.graph.n_active,
             **calibration_stats(c.graph.calibration),
             **({} if c.graph.lidar is None else c.graph.lidar.as_dict()),
+            **({} if c.graph.bias is None else c.graph.bias.as_dict()),
             **c.graph.stats.as_dict(),
             "map_scans": int(c.mapped.shape[0]),
             "seconds": round(c.seconds, 3),

@@ -56,6 +56,7 @@ from slam_core import se2
 from slam_core.errors import GeometryError
 from slam_core.lidar_scale import LidarScale, LidarScaleParams, lidar_scale
 from slam_core.likelihood import FieldWindow
+from slam_core.posegraph_bias import BiasCheck, BiasCheckParams, check_bias
 from slam_core.posegraph_match import (
     KeyframeScans,
     MapModel,
@@ -109,6 +110,11 @@ class BackendParams:
     # slam_core.lidar_scale), where enough pairs see along the path
     lidar_scale: bool = False
     lidar: LidarScaleParams = field(default_factory=LidarScaleParams)
+    # ... and the gyro bias checked against the loop-closed graph on a chain as stiff as
+    # the gyro's measured noise (slam_core.posegraph_bias): the filter's fit is replaced
+    # only where the loops reject it (a filter that lost its heading)
+    bias_check: bool = False
+    bias: BiasCheckParams = field(default_factory=BiasCheckParams)
     seq_edges: bool = True  # chain the filter's steps (without: odometry and loops only)
     # --- uncertainty along the chain (gating) ------------------------------------------
     chain_q_xy: float = 0.05**2  # m^2 per metre of path
@@ -206,6 +212,7 @@ class BackendParams:
 GOOD_GYRO: dict[str, object] = {
     "odo_calibrate": True,
     "lidar_scale": True,
+    "bias_check": True,
     "seq_edges": False,
     "odo_sigma_xy": 0.003,
     "odo_frac": 0.005,
@@ -584,6 +591,7 @@ class BackendResult:
     # (distance scale, heading-rate bias rad/s) the odometry was calibrated with
     calibration: tuple[float, float] | None = None
     lidar: LidarScale | None = None  # the lidar's measurement of the scale, if made
+    bias: BiasCheck | None = None  # the gyro bias's check against the graph, if made
 
 
 def optimise_keyframes(
@@ -591,11 +599,15 @@ def optimise_keyframes(
     params: BackendParams,
     odometry: np.ndarray | None = None,
     t_s: np.ndarray | None = None,
+    gyro_noise: float | None = None,
 ) -> BackendResult:
     """Correct the keyframes' poses (K, 3) by loop closure (see the module docstring);
     ``odometry`` (K, 3): dead reckoning at the keyframes (adds odometry edges), calibrated
-    first with ``odo_calibrate`` (needs the keyframes' stamps ``t_s`` (K,) s)."""
+    first with ``odo_calibrate`` (needs the keyframes' stamps ``t_s`` (K,) s); with
+    ``bias_check`` and the gyro's angle random walk ``gyro_noise`` (rad/sqrt(s)), the
+    calibration's bias checked against the loops."""
     p = params
+    raw_odometry = odometry
     poses, points = scans.poses, scans.points
     x = np.asarray(poses, dtype=np.float64).copy()
     dist = travelled(x)  # path is measured on the filter's poses, fixed over rounds
@@ -635,6 +647,26 @@ def optimise_keyframes(
         for phi in (*p.dcs_anneal, p.dcs_phi):
             x = pg.solve(x, edges, phi)
     stats.accepted = len(loops)
+    checked = None
+    if p.bias_check and calibration is not None and loops and gyro_noise is not None:
+        assert raw_odometry is not None and t_s is not None  # calibration needs them
+        chain_params = replace(p, seq_edges=False, seq_refine=False)
+
+        def chain(odo: np.ndarray) -> pg.Edges:
+            return sequential_edges(scans.at(x), chain_params, odo)
+
+        loop_edges = _with_loops(pg.Edges(), loops)
+        checked = check_bias(
+            raw_odometry, t_s, calibration[0], calibration[1], chain, loop_edges, x,
+            gyro_noise, p.dcs_phi, p.bias,
+        )  # fmt: skip
+        if checked.replaced:
+            calibration = (calibration[0], checked.bias)
+            odometry = calibrated_odometry(raw_odometry, t_s, *calibration)
+            base = sequential_edges(scans.at(x), p, odometry)
+            edges = _with_loops(base, loops)
+            for phi in (*p.dcs_anneal, p.dcs_phi):
+                x = pg.solve(x, edges, phi)
     if calibration is not None and not loops:
         # no loop was solved: the calibrated chain alone
         edges = base
@@ -644,7 +676,7 @@ def optimise_keyframes(
         x = anchored(x, np.asarray(poses, dtype=np.float64), weights)
     w = pg.edge_weights(x, edges, p.dcs_phi)
     n_active = int((w[edges.robust] > 0.5).sum())
-    return BackendResult(x, edges, loops, stats, n_active, calibration, measured)
+    return BackendResult(x, edges, loops, stats, n_active, calibration, measured, checked)
 
 
 def anchored(corrected: np.ndarray, reference: np.ndarray, weights: np.ndarray) -> np.ndarray:

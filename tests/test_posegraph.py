@@ -12,6 +12,7 @@ from shared_paths import CARMEN
 
 from slam_core import lidar_scale as ls
 from slam_core import posegraph as pg
+from slam_core import posegraph_bias as pb
 from slam_core import posegraph_loops as pl
 from slam_core import posegraph_match as pm
 from slam_core import posegraph_odometry as po
@@ -384,3 +385,89 @@ def test_lidar_scale_declines_without_enough_pairs_that_see_along_the_path() -> 
     odometry = _odometry_of(truth, 1.006, 0.0, 0.1)
     got = ls.lidar_scale(odometry, t_s, 0.0, _noisy_scans(truth, street, 5), ls.LidarScaleParams())
     assert got.scale is None and got.pairs > 50 and got.informative < 10
+
+
+# --- the gyro bias checked against the loops --------------------------------------------
+DEG_H = math.radians(1.0) / 3600.0
+
+
+def _gyro_odometry(
+    truth: np.ndarray, bias: float, noise: float, dt: float, seed: int
+) -> np.ndarray:
+    """Dead reckoning of ``truth`` with a gyro bias (rad/s) and angle random walk ``noise``
+    (rad/sqrt(s)) over steps of ``dt`` s."""
+    rng = np.random.default_rng(seed)
+    steps = se2.between(truth[:-1], truth[1:])
+    steps[:, 2] += bias * dt + rng.normal(0.0, noise * math.sqrt(dt), steps.shape[0])
+    out = [truth[0]]
+    for z in steps:
+        out.append(se2.compose(out[-1], z))
+    return np.array(out)
+
+
+def _laps() -> tuple[np.ndarray, pg.Edges]:
+    """Three laps of a 200 x 120 m block at 10 m/s, 1 m steps, and exact loops (0.2 m,
+    0.5 deg) from every 10th pose of laps 2 and 3 to lap 1."""
+    lap = _route([(0, 0), (200, 0), (200, 120), (0, 120), (0, 0)])
+    truth = np.concatenate([lap, lap, lap])
+    n = lap.shape[0]
+    loops = pg.Edges()
+    j = np.arange(0, n, 10)
+    for i in (j + n, j + 2 * n):
+        z = se2.between(truth[j], truth[i])
+        loops.extend(j, i, z, pg.information(0.2, math.radians(0.5)), pg.LOOP)
+    return truth, loops
+
+
+def _odometry_chain(odo: np.ndarray) -> pg.Edges:
+    z = se2.between(odo[:-1], odo[1:])
+    n = odo.shape[0]
+    sxy = 0.003 + 0.005 * np.hypot(z[:, 0], z[:, 1])
+    syaw = np.full(n - 1, math.radians(0.01))
+    edges = pg.Edges()
+    edges.extend(
+        np.arange(n - 1), np.arange(1, n), z, pg.informations(sxy**2, syaw**2), pg.ODOMETRY
+    )
+    return edges
+
+
+@pytest.mark.parametrize("fit_error_deg_h", [0.5, -40.0, 60.0])
+def test_bias_check_replaces_a_fit_the_loops_reject_and_keeps_a_good_one(
+    fit_error_deg_h: float,
+) -> None:
+    truth, loops = _laps()
+    dt, noise, bias = 0.1, 6e-5, 9.0 * DEG_H
+    t_s = np.arange(truth.shape[0]) * dt
+    odometry = _gyro_odometry(truth, bias, noise, dt, seed=3)
+    fitted = bias + fit_error_deg_h * DEG_H
+    # the loop-closed graph on the back end's chain at the fitted bias
+    start = po.calibrated_odometry(odometry, t_s, 1.0, fitted)
+    edges = _odometry_chain(start)
+    edges.extend(loops.i, loops.j, loops.z, loops.info, pg.LOOP)
+    for phi in (1e4, 1e3, 1e2, 5.0):
+        start = pg.solve(start, edges, phi)
+    check = pb.check_bias(
+        odometry, t_s, 1.0, fitted, _odometry_chain, loops, start, noise, 5.0,
+        pb.BiasCheckParams(),
+    )  # fmt: skip
+    if abs(fit_error_deg_h) < 1.0:
+        assert not check.replaced
+        assert check.bias == fitted
+    else:
+        assert check.replaced, check
+        assert abs(check.bias - bias) < 2.0 * DEG_H, check.bias / DEG_H
+        assert check.cost_difference > pb.CHI2_1DOF_999
+
+
+def test_still_heading_noise_measures_the_gyro_random_walk_at_stops() -> None:
+    rng = np.random.default_rng(5)
+    dt, noise, bias = 0.01, 6e-5, 9.0 * DEG_H
+    t_ns = (np.arange(20000) * dt * 1e9).astype(np.int64)  # 200 s
+    moving = (t_ns > 50e9) & (t_ns < 150e9)  # stands still 50 s at each end
+    yaw = np.cumsum(bias * dt + rng.normal(0.0, noise * math.sqrt(dt), t_ns.shape[0]))
+    x = np.cumsum(np.where(moving, 10.0 * dt, 0.0))
+    poses = np.column_stack([x, np.zeros_like(x), yaw])
+    got = pb.still_heading_noise(t_ns, poses, 10)
+    assert got is not None and abs(got / noise - 1.0) < 0.3
+    # too few still seconds: no measurement
+    assert pb.still_heading_noise(t_ns[:5500], poses[:5500], 60) is None
