@@ -117,6 +117,97 @@ def field_window(
 
 
 # Over 80 lines on purpose: one compiled loop nest; split, numba would call per point.
+@njit(cache=True, nogil=True)
+def _correlate_one(
+    n: int,
+    particles: np.ndarray,
+    points: np.ndarray,
+    support: np.ndarray,
+    yaw_offsets: np.ndarray,
+    yaw_neighbours: np.ndarray,
+    k: int,
+    resolution: float,
+    field: np.ndarray,
+    ix0: int,
+    iy0: int,
+    prior: np.ndarray,
+    yaw_penalty: np.ndarray,
+    scores: np.ndarray,
+    best_score: np.ndarray,
+    best_offset: np.ndarray,
+    refined: np.ndarray,
+) -> None:
+    """``correlate_field`` for particle ``n``."""
+    n_yaw = yaw_offsets.shape[0]
+    width = 2 * k + 1
+    inv_res = 1.0 / resolution
+    h, w = field.shape
+    per_particle = yaw_penalty.shape[0] > 0
+    sc = scores[n]
+    sc[:, :, :] = 0.0
+    for j in range(n_yaw):
+        yaw = particles[n, 2] + yaw_offsets[j]
+        c = np.cos(yaw)
+        s = np.sin(yaw)
+        for p in range(points.shape[0]):
+            if support[p] == 0:
+                continue
+            wx = particles[n, 0] + c * points[p, 0] - s * points[p, 1]
+            wy = particles[n, 1] + s * points[p, 0] + c * points[p, 1]
+            # continuous cell coordinates relative to the cell centres of the window
+            u = wx * inv_res - 0.5 - ix0
+            v = wy * inv_res - 0.5 - iy0
+            cu = int(np.floor(u))
+            cv = int(np.floor(v))
+            fx = u - cu
+            fy = v - cv
+            col0 = cu - k
+            row0 = cv - k
+            if col0 < 0 or row0 < 0 or col0 + width >= w or row0 + width >= h:
+                continue  # the window is sized so this does not happen
+            for a in range(width):
+                r = row0 + a
+                for b in range(width):
+                    q = col0 + b
+                    f0 = field[r, q] + fx * (field[r, q + 1] - field[r, q])
+                    f1 = field[r + 1, q] + fx * (field[r + 1, q + 1] - field[r + 1, q])
+                    sc[j, a, b] += f0 + fy * (f1 - f0)
+    top = -np.inf
+    bj = 0
+    ba = k
+    bb = k
+    for j in range(n_yaw):
+        pen = yaw_penalty[n, j] if per_particle else 0.0
+        for a in range(width):
+            for b in range(width):
+                val = sc[j, a, b] - prior[j, a, b] - pen
+                sc[j, a, b] = val
+                if val > top:
+                    top = val
+                    bj = j
+                    ba = a
+                    bb = b
+    best_score[n] = top
+    best_offset[n, 0] = bb - k
+    best_offset[n, 1] = ba - k
+    best_offset[n, 2] = bj
+    dx = 0.0
+    if 0 < bb < width - 1:
+        dx = _vertex(sc[bj, ba, bb - 1], top, sc[bj, ba, bb + 1])
+    dy = 0.0
+    if 0 < ba < width - 1:
+        dy = _vertex(sc[bj, ba - 1, bb], top, sc[bj, ba + 1, bb])
+    lo = yaw_neighbours[bj, 0]
+    hi = yaw_neighbours[bj, 1]
+    dyaw = 0.0
+    if lo >= 0 and hi >= 0:
+        step = 0.5 * (yaw_offsets[hi] - yaw_offsets[lo])
+        dyaw = _vertex(sc[lo, ba, bb], top, sc[hi, ba, bb]) * step
+    refined[n, 0] = (bb - k + dx) * resolution
+    refined[n, 1] = (ba - k + dy) * resolution
+    refined[n, 2] = yaw_offsets[bj] + dyaw
+
+
 @njit(cache=True, parallel=True, nogil=True)
 def correlate_field(
     particles: np.ndarray,
@@ -154,76 +245,70 @@ def correlate_field(
     sub-cell refinement (each part within half a step of ``best_offset``).
     Ties go to the first offset in scan order, yaw offset 0 first.
     """
-    n_particles = particles.shape[0]
-    n_yaw = yaw_offsets.shape[0]
-    width = 2 * k + 1
-    inv_res = 1.0 / resolution
-    h, w = field.shape
-    per_particle = yaw_penalty.shape[0] > 0
-    for n in prange(n_particles):
-        sc = scores[n]
-        sc[:, :, :] = 0.0
-        for j in range(n_yaw):
-            yaw = particles[n, 2] + yaw_offsets[j]
-            c = np.cos(yaw)
-            s = np.sin(yaw)
-            for p in range(points.shape[0]):
-                if support[p] == 0:
-                    continue
-                wx = particles[n, 0] + c * points[p, 0] - s * points[p, 1]
-                wy = particles[n, 1] + s * points[p, 0] + c * points[p, 1]
-                # continuous cell coordinates relative to the cell centres of the window
-                u = wx * inv_res - 0.5 - ix0
-                v = wy * inv_res - 0.5 - iy0
-                cu = int(np.floor(u))
-                cv = int(np.floor(v))
-                fx = u - cu
-                fy = v - cv
-                col0 = cu - k
-                row0 = cv - k
-                if col0 < 0 or row0 < 0 or col0 + width >= w or row0 + width >= h:
-                    continue  # the window is sized so this does not happen
-                for a in range(width):
-                    r = row0 + a
-                    for b in range(width):
-                        q = col0 + b
-                        f0 = field[r, q] + fx * (field[r, q + 1] - field[r, q])
-                        f1 = field[r + 1, q] + fx * (field[r + 1, q + 1] - field[r + 1, q])
-                        sc[j, a, b] += f0 + fy * (f1 - f0)
-        top = -np.inf
-        bj = 0
-        ba = k
-        bb = k
-        for j in range(n_yaw):
-            pen = yaw_penalty[n, j] if per_particle else 0.0
-            for a in range(width):
-                for b in range(width):
-                    val = sc[j, a, b] - prior[j, a, b] - pen
-                    sc[j, a, b] = val
-                    if val > top:
-                        top = val
-                        bj = j
-                        ba = a
-                        bb = b
-        best_score[n] = top
-        best_offset[n, 0] = bb - k
-        best_offset[n, 1] = ba - k
-        best_offset[n, 2] = bj
-        dx = 0.0
-        if 0 < bb < width - 1:
-            dx = _vertex(sc[bj, ba, bb - 1], top, sc[bj, ba, bb + 1])
-        dy = 0.0
-        if 0 < ba < width - 1:
-            dy = _vertex(sc[bj, ba - 1, bb], top, sc[bj, ba + 1, bb])
-        lo = yaw_neighbours[bj, 0]
-        hi = yaw_neighbours[bj, 1]
-        dyaw = 0.0
-        if lo >= 0 and hi >= 0:
-            step = 0.5 * (yaw_offsets[hi] - yaw_offsets[lo])
-            dyaw = _vertex(sc[lo, ba, bb], top, sc[hi, ba, bb]) * step
-        refined[n, 0] = (bb - k + dx) * resolution
-        refined[n, 1] = (ba - k + dy) * resolution
-        refined[n, 2] = yaw_offsets[bj] + dyaw
+    for n in prange(particles.shape[0]):
+        _correlate_one(
+            n,
+            particles,
+            points,
+            support,
+            yaw_offsets,
+            yaw_neighbours,
+            k,
+            resolution,
+            field,
+            ix0,
+            iy0,
+            prior,
+            yaw_penalty,
+            scores,
+            best_score,
+            best_offset,
+            refined,
+        )
+
+
+@njit(cache=True, nogil=True)
+def correlate_field_serial(
+    particles: np.ndarray,
+    points: np.ndarray,
+    support: np.ndarray,
+    yaw_offsets: np.ndarray,
+    yaw_neighbours: np.ndarray,
+    k: int,
+    resolution: float,
+    field: np.ndarray,
+    ix0: int,
+    iy0: int,
+    prior: np.ndarray,
+    yaw_penalty: np.ndarray,
+    scores: np.ndarray,
+    best_score: np.ndarray,
+    best_offset: np.ndarray,
+    refined: np.ndarray,
+) -> None:
+    """``correlate_field`` on the calling thread: the same outputs. For one pose (the back
+    end's matches), where waking the parallel workers costs more than the scoring (on a
+    loaded machine up to 10 ms a call, against about 1 ms of work)."""
+    for n in range(particles.shape[0]):
+        _correlate_one(
+            n,
+            particles,
+            points,
+            support,
+            yaw_offsets,
+            yaw_neighbours,
+            k,
+            resolution,
+            field,
+            ix0,
+            iy0,
+            prior,
+            yaw_penalty,
+            scores,
+            best_score,
+            best_offset,
+            refined,
+        )
 
 
 @njit(cache=True, nogil=True, inline="always")

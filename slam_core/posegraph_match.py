@@ -2,7 +2,7 @@
 
 A submap is a fresh tiled occupancy grid with a few keyframes' scans ray traced at their
 current poses (``kernels.update_map``, as the engine maps); a query is matched on its
-likelihood field (``likelihood.field_window`` and ``likelihood.correlate_field``, the
+likelihood field (``likelihood.field_window`` and ``likelihood.correlate_field_serial``, the
 engine's field observation model with one "particle" and no prior): a coarse search over
 a wide window, then a fine one around its best. The coarse score volume also gives the
 second-best peak outside an exclusion zone (the ambiguity of the match); the moments of a
@@ -175,7 +175,8 @@ def correlate(
     best_score = np.zeros(1)
     best_offset = np.zeros((1, 3), dtype=np.int64)
     refined = np.zeros((1, 3))
-    likelihood.correlate_field(
+    # one pose: on this thread (waking numba's workers would cost more than the scoring)
+    likelihood.correlate_field_serial(
         particle,
         np.ascontiguousarray(points, dtype=np.float64),
         np.ones(points.shape[0], dtype=np.int32),

@@ -142,3 +142,11 @@ def test_correlate_field_matches_numpy_and_refines_below_a_cell() -> None:
         np.zeros((0, 5)), scores, best.copy(), offset.copy(), again,
     )  # fmt: skip
     assert np.array_equal(again, refined)
+    # The serial twin (the back end's single poses) gives the same bits.
+    serial = (scores.copy(), best.copy(), offset.copy(), np.zeros((n, 3)))
+    likelihood.correlate_field_serial(
+        particles, points, support, yaws, nb, k, res, win.field, win.ix0, win.iy0, prior,
+        np.zeros((0, 5)), *serial,
+    )  # fmt: skip
+    assert np.array_equal(serial[1], best) and np.array_equal(serial[2], offset)
+    assert np.array_equal(serial[3], refined) and np.array_equal(serial[0], scores)
