@@ -29,7 +29,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from slam_core import se2
-from slam_core.posegraph_match import path_cloud
+from slam_core.posegraph_match import PlacedScans, path_cloud
 from slam_core.posegraph_odometry import calibrated_odometry, travelled
 
 
@@ -197,8 +197,10 @@ def lidar_scale(
     with ThreadPoolExecutor(max(1, p.threads)) as pool:
 
         def measured(placed: np.ndarray, screen: bool) -> list[tuple[tuple[int, int], _Chord]]:
+            scans = PlacedScans(placed, points)  # shared by the pairs (and threads)
+
             def one(km: tuple[int, int]) -> _Chord | None:
-                return _measure(placed, points, dist, km[0], km[1], p, screen)
+                return _measure(scans, dist, km[0], km[1], p, screen)
 
             todo = [(int(k), int(m)) for k, m in pairs]
             chords = pool.map(one, todo)
@@ -231,8 +233,7 @@ class _Chord:
 
 
 def _measure(
-    placed: np.ndarray,
-    points: Sequence[np.ndarray],
+    scans: PlacedScans,
     dist: np.ndarray,
     k: int,
     m: int,
@@ -241,12 +242,12 @@ def _measure(
 ) -> _Chord | None:
     """Pair (k, m) registered (``screen``: its first iteration only), if it sees along
     the path."""
-    z_odo = se2.between(placed[k], placed[m])
+    z_odo = se2.between(scans.poses[k], scans.poses[m])
     length = float(np.hypot(z_odo[0], z_odo[1]))
     if length <= 0.0:
         return None
     u = z_odo[:2] / length
-    got = _pair(placed, points, dist, k, m, z_odo, u, p, screen)
+    got = _pair(scans, dist, k, m, z_odo, u, p, screen)
     if got is None:
         return None
     z, h = got
@@ -257,8 +258,7 @@ def _measure(
 
 
 def _pair(
-    placed: np.ndarray,
-    points: Sequence[np.ndarray],
+    scans: PlacedScans,
     dist: np.ndarray,
     k: int,
     m: int,
@@ -267,17 +267,17 @@ def _pair(
     p: LidarScaleParams,
     screen: bool,
 ) -> tuple[np.ndarray, np.ndarray] | None:
-    dst, src = cloud_around(placed, points, dist, k, p), cloud_around(placed, points, dist, m, p)
+    dst, src = cloud_around(scans, dist, k, p), cloud_around(scans, dist, m, p)
     if dst is None or src is None:
         return None
     return register(src, dst, guess, p, along, screen)
 
 
 def cloud_around(
-    placed: np.ndarray, points: Sequence[np.ndarray], dist: np.ndarray, k: int, p: LidarScaleParams
+    scans: PlacedScans, dist: np.ndarray, k: int, p: LidarScaleParams
 ) -> np.ndarray | None:
-    """The scans within ``half`` m of path of keyframe ``k`` placed by ``placed`` (K, 3), in
+    """The scans within ``half`` m of path of keyframe ``k`` as placed in ``scans``, in
     ``k``'s frame, one point per ``cell``, at most ``max_points``; ``None`` below
     ``min_points``."""
-    cloud = path_cloud(placed, points, dist, k, p.half, p.cell, p.max_points)
+    cloud = path_cloud(scans, dist, k, p.half, p.cell, p.max_points)
     return None if cloud.shape[0] < p.min_points else cloud  # max_points > min_points

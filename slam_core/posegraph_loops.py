@@ -60,6 +60,7 @@ from slam_core.posegraph_match import (
     KeyframeScans,
     MapModel,
     Match,
+    PlacedScans,
     Search,
     build_grid,
     correlate,
@@ -483,11 +484,9 @@ def loop_candidates(
     return [j for _, j in ranked[: p.max_candidates]]
 
 
-def _query_cloud(
-    poses: np.ndarray, points: Sequence[np.ndarray], dist: np.ndarray, i: int, p: BackendParams
-) -> np.ndarray:
+def _query_cloud(scans: PlacedScans, dist: np.ndarray, i: int, p: BackendParams) -> np.ndarray:
     cell = p.coarse_resolution / 2.0
-    return path_cloud(poses, points, dist, i, p.query_half, cell, p.query_points)
+    return path_cloud(scans, dist, i, p.query_half, cell, p.query_points)
 
 
 def verify_match(
@@ -699,6 +698,7 @@ def _detect(
     fine_search = Search(
         p.fine_resolution, p.fine_sigma, p.fine_search, p.fine_search_yaw_deg, p.fine_yaw_step_deg
     )
+    placed = PlacedScans(x, points)  # the query clouds overlap: each scan placed once
     for i in queries.tolist():
         if points[i].shape[0] < p.min_points:
             continue
@@ -716,7 +716,7 @@ def _detect(
             tested.add((i, c))
             stats.candidates += 1
             fields = submaps.fields(c)
-            cloud = _query_cloud(x, points, dist, i, p)
+            cloud = _query_cloud(placed, dist, i, p)
             if fields is None or cloud.shape[0] < p.min_points:
                 continue
             yaw_gate = math.degrees(p.gate_sigmas * float(s_yaw[j]))

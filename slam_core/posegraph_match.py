@@ -231,30 +231,47 @@ def match_covariance(
     return (d * wf[:, None]).T @ d
 
 
-def local_cloud(
-    poses: np.ndarray, points: Sequence[np.ndarray], nodes: Sequence[int], centre: int, cell: float
-) -> np.ndarray:
+class PlacedScans:
+    """Keyframes' scans ``points[k]`` (P_k, 2, vehicle frame) placed in the world by
+    ``poses`` (K, 3), each on its first use: the clouds of neighbouring keyframes share
+    most of their scans. Threads may share one: two that place the same scan at once
+    store the same array."""
+
+    def __init__(self, poses: np.ndarray, points: Sequence[np.ndarray]) -> None:
+        self.poses = poses
+        self.points = points
+        self._world: list[np.ndarray | None] = [None] * len(points)
+
+    def world(self, q: int) -> np.ndarray:
+        """(P_q, 2) scan ``q``'s points in the world frame, m."""
+        placed = self._world[q]
+        if placed is None:
+            pts = self.points[q]
+            placed = compose(self.poses[q], np.column_stack([pts, np.zeros(pts.shape[0])]))[:, :2]
+            self._world[q] = placed
+        return placed
+
+
+def local_cloud(scans: PlacedScans, nodes: Sequence[int], centre: int, cell: float) -> np.ndarray:
     """The points of ``nodes`` in the frame of node ``centre``, one point per ``cell`` m
     cell (the first in node order): a query richer than one scan, of bounded size."""
-    clouds = []
-    for q in nodes:
-        if points[q].shape[0]:
-            world = compose(poses[q], np.column_stack([points[q], np.zeros(points[q].shape[0])]))
-            clouds.append(world[:, :2])
+    clouds = [scans.world(q) for q in nodes if scans.points[q].shape[0]]
     if not clouds:
         return np.zeros((0, 2))
     world = np.concatenate(clouds)
-    c, s = np.cos(poses[centre, 2]), np.sin(poses[centre, 2])
-    d = world - poses[centre, :2]
+    pose = scans.poses[centre]
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    d = world - pose[:2]
     local = np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]])
     keys = np.floor(local / cell).astype(np.int64)
-    _, first = np.unique(keys, axis=0, return_index=True)
+    # one integer per cell (a row-wise unique sorts structured rows, several times slower)
+    keys -= keys.min(axis=0)
+    _, first = np.unique(keys[:, 0] * (int(keys[:, 1].max()) + 1) + keys[:, 1], return_index=True)
     return np.ascontiguousarray(local[np.sort(first)])
 
 
 def path_cloud(
-    poses: np.ndarray,
-    points: Sequence[np.ndarray],
+    scans: PlacedScans,
     dist: np.ndarray,
     centre: int,
     half: float,
@@ -264,7 +281,7 @@ def path_cloud(
     """``local_cloud`` of the keyframes within ``half`` m of path (``dist`` (K,)) of node
     ``centre``, evenly thinned (deterministically) to at most ``max_points``."""
     nodes = np.nonzero(np.abs(dist - dist[centre]) <= half)[0].tolist()
-    cloud = local_cloud(poses, points, nodes, centre, cell)
+    cloud = local_cloud(scans, nodes, centre, cell)
     if cloud.shape[0] > max_points:
         cloud = cloud[np.linspace(0, cloud.shape[0] - 1, max_points).astype(np.int64)]
     return cloud
