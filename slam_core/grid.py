@@ -10,6 +10,7 @@ is what the compiled kernels in ``slam_core.kernels`` index.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -92,10 +93,11 @@ class TiledGrid:
         so it can take one new tile per tile of the box. Tiles are only allocated when a
         ray touches them.
         """
-        c_lo = self.world_to_cell(np.array([x_min, y_min]))
-        c_hi = self.world_to_cell(np.array([x_max, y_max]))
-        tx_lo, ty_lo = (int(v) >> self.shift for v in c_lo)
-        tx_hi, ty_hi = (int(v) >> self.shift for v in c_hi)
+        # ``world_to_cell`` on Python floats (the same division and floor): this runs once
+        # per mapped scan, where numpy's per-call cost was most of its time
+        res, shift = self.resolution, self.shift
+        tx_lo, ty_lo = math.floor(x_min / res) >> shift, math.floor(y_min / res) >> shift
+        tx_hi, ty_hi = math.floor(x_max / res) >> shift, math.floor(y_max / res) >> shift
         self._cover_tiles(tx_lo, ty_lo, tx_hi, ty_hi)
         need = self.n_tiles + (tx_hi - tx_lo + 1) * (ty_hi - ty_lo + 1)
         if need > self.pool.shape[0]:

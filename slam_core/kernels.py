@@ -51,6 +51,31 @@ def scan_points_2d(
     return n
 
 
+@njit(cache=True, nogil=True)
+def scan_points_rows(
+    ranges: np.ndarray,
+    directions: np.ndarray,
+    translation: np.ndarray,
+    min_range: float,
+    max_range: float,
+    z_min: float,
+    z_max: float,
+    out: np.ndarray,
+    counts: np.ndarray,
+) -> int:
+    """``scan_points_2d`` of every row of ``ranges`` (S, B), packed one scan after another
+    into out (S * B, 2) float64; counts (S,) int64 gets each scan's count. Returns the
+    total."""
+    total = 0
+    for i in range(ranges.shape[0]):
+        n = scan_points_2d(
+            ranges[i], directions, translation, min_range, max_range, z_min, z_max, out[total:]
+        )
+        counts[i] = n
+        total += n
+    return total
+
+
 @njit(cache=True, nogil=True, inline="always")
 def _cell_value(
     ix: int,

@@ -70,13 +70,16 @@ def scan_points(
     """Each scan's valid returns as (P, 2) vehicle-frame points, as the engine extracts
     them (``kernels.scan_points_2d``). ranges: (S, B) m; directions: (B, 3) unit vectors in
     the vehicle frame; translation: (3,) lidar origin in the vehicle frame (m)."""
-    buf = np.zeros((ranges.shape[1], 2))
-    out = []
+    if ranges.shape[0] == 0:
+        return []
     tr = np.asarray(translation, dtype=np.float64)
-    for row in ranges:
-        n = kernels.scan_points_2d(row, directions, tr, min_range, max_range, z_min, z_max, buf)
-        out.append(buf[:n].copy())
-    return out
+    buf = np.empty((ranges.shape[0] * ranges.shape[1], 2))
+    counts = np.zeros(ranges.shape[0], dtype=np.int64)
+    # one compiled call for all the scans (a call per scan cost more than the points)
+    total = kernels.scan_points_rows(
+        ranges, directions, tr, min_range, max_range, z_min, z_max, buf, counts
+    )
+    return np.split(buf[:total].copy(), np.cumsum(counts)[:-1])
 
 
 @dataclass(frozen=True)
