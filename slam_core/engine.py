@@ -134,6 +134,10 @@ class SlamEngine:
         self._scan_index = idx
         self._scan_t = inputs.scan_t[idx]
         self._odo = inputs.odometry.interpolate(self._scan_t)
+        # every scan's odometry step at once: the same floats as one call per scan (numpy's
+        # float64 sin and cos agree on arrays and scalars), without its per-call cost
+        self._odo_steps = relative_motion(self._odo[:-1], self._odo[1:])
+        self._odo_steps.flags.writeable = False
         self._directions = inputs.beam_directions()
         self._translation = np.asarray(inputs.lidar_extrinsic.translation, dtype=np.float64)
         self._sensor_xy = np.ascontiguousarray(self._translation[:2])
@@ -277,7 +281,7 @@ class SlamEngine:
 
     def _odometry_increment(self, i: int) -> np.ndarray:
         p = self.params
-        inc = relative_motion(self._odo[i - 1], self._odo[i])
+        inc = self._odo_steps[i - 1]
         dt = float(self._scan_t[i] - self._scan_t[i - 1]) * 1e-9
         speed = np.hypot(inc[0], inc[1]) / dt
         if not (speed <= p.max_speed and abs(inc[2]) / dt <= p.max_yaw_rate):

@@ -1,7 +1,8 @@
 """Particle filter over planar poses: prediction, weight update, N_eff, resampling.
 
-Pure numpy over (N, 3) particle arrays [x, y, yaw] in the world frame (m, rad). All
-randomness comes from the ``np.random.Generator`` passed in.
+Numpy over (N, 3) particle arrays [x, y, yaw] in the world frame (m, rad), the motion
+step compiled (it runs once per scan). All randomness comes from the
+``np.random.Generator`` passed in.
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from collections.abc import Callable
 from typing import Literal
 
 import numpy as np
+from numba import njit
 
 from slam_core.errors import GeometryError, ParameterError
 from slam_core.se2 import compose
@@ -54,9 +56,38 @@ def predict(
     """
     _check_particles(particles)
     if np.any(sigma > 0):
-        noise = rng.standard_normal(particles.shape) * sigma
-        return compose(particles, increment + noise)
+        out = np.empty_like(particles, dtype=np.float64)
+        _compose_noisy(
+            np.asarray(particles, dtype=np.float64),
+            np.asarray(increment, dtype=np.float64),
+            rng.standard_normal(particles.shape),
+            np.asarray(sigma, dtype=np.float64),
+            out,
+        )
+        return out
     return compose(particles, increment)
+
+
+@njit(cache=True, nogil=True)
+def _compose_noisy(
+    particles: np.ndarray,
+    increment: np.ndarray,
+    normals: np.ndarray,
+    sigma: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """out (N, 3) = ``se2.compose(particles, increment + normals * sigma)``, the same
+    operations in the same order (so the same floats), in one compiled call instead of a
+    dozen numpy ones per scan."""
+    for n in range(particles.shape[0]):
+        dx = increment[0] + normals[n, 0] * sigma[0]
+        dy = increment[1] + normals[n, 1] * sigma[1]
+        dyaw = increment[2] + normals[n, 2] * sigma[2]
+        c = np.cos(particles[n, 2])
+        s = np.sin(particles[n, 2])
+        out[n, 0] = particles[n, 0] + c * dx - s * dy
+        out[n, 1] = particles[n, 1] + s * dx + c * dy
+        out[n, 2] = particles[n, 2] + dyaw
 
 
 def log_softmax_update(log_weights: np.ndarray, scores: np.ndarray, temperature: float) -> None:
