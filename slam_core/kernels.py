@@ -60,20 +60,26 @@ def scan_points_rows(
     max_range: float,
     z_min: float,
     z_max: float,
-    out: np.ndarray,
     counts: np.ndarray,
-) -> int:
-    """``scan_points_2d`` of every row of ``ranges`` (S, B), packed one scan after another
-    into out (S * B, 2) float64; counts (S,) int64 gets each scan's count. Returns the
-    total."""
+) -> np.ndarray:
+    """``scan_points_2d`` of every row of ``ranges`` (S, B): (total, 2) float64 vehicle-frame
+    points, one scan after another; counts (S,) int64 gets each scan's count. Two passes
+    (count, then fill), so nothing larger than the points is allocated."""
+    scratch = np.empty((ranges.shape[1], 2))
     total = 0
     for i in range(ranges.shape[0]):
-        n = scan_points_2d(
-            ranges[i], directions, translation, min_range, max_range, z_min, z_max, out[total:]
+        counts[i] = scan_points_2d(
+            ranges[i], directions, translation, min_range, max_range, z_min, z_max, scratch
         )
-        counts[i] = n
-        total += n
-    return total
+        total += counts[i]
+    out = np.empty((total, 2))
+    at = 0
+    for i in range(ranges.shape[0]):
+        n = scan_points_2d(
+            ranges[i], directions, translation, min_range, max_range, z_min, z_max, out[at:]
+        )
+        at += n
+    return out
 
 
 @njit(cache=True, nogil=True, inline="always")

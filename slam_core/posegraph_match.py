@@ -73,13 +73,12 @@ def scan_points(
     if ranges.shape[0] == 0:
         return []
     tr = np.asarray(translation, dtype=np.float64)
-    buf = np.empty((ranges.shape[0] * ranges.shape[1], 2))
     counts = np.zeros(ranges.shape[0], dtype=np.int64)
     # one compiled call for all the scans (a call per scan cost more than the points)
-    total = kernels.scan_points_rows(
-        ranges, directions, tr, min_range, max_range, z_min, z_max, buf, counts
+    packed = kernels.scan_points_rows(
+        ranges, directions, tr, min_range, max_range, z_min, z_max, counts
     )
-    return np.split(buf[:total].copy(), np.cumsum(counts)[:-1])
+    return np.split(packed, np.cumsum(counts)[:-1])
 
 
 @dataclass(frozen=True)
