@@ -51,6 +51,37 @@ def scan_points_2d(
     return n
 
 
+@njit(cache=True, nogil=True)
+def scan_points_rows(
+    ranges: np.ndarray,
+    directions: np.ndarray,
+    translation: np.ndarray,
+    min_range: float,
+    max_range: float,
+    z_min: float,
+    z_max: float,
+    counts: np.ndarray,
+) -> np.ndarray:
+    """``scan_points_2d`` of every row of ``ranges`` (S, B): (total, 2) float64 vehicle-frame
+    points, one scan after another; counts (S,) int64 gets each scan's count. Two passes
+    (count, then fill), so nothing larger than the points is allocated."""
+    scratch = np.empty((ranges.shape[1], 2))
+    total = 0
+    for i in range(ranges.shape[0]):
+        counts[i] = scan_points_2d(
+            ranges[i], directions, translation, min_range, max_range, z_min, z_max, scratch
+        )
+        total += counts[i]
+    out = np.empty((total, 2))
+    at = 0
+    for i in range(ranges.shape[0]):
+        n = scan_points_2d(
+            ranges[i], directions, translation, min_range, max_range, z_min, z_max, out[at:]
+        )
+        at += n
+    return out
+
+
 @njit(cache=True, nogil=True, inline="always")
 def _cell_value(
     ix: int,
