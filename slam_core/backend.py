@@ -94,7 +94,9 @@ def correct(engine: SlamEngine, params: RunParams, bp: BackendParams | None = No
         bp,
         odometry[key],
         trajectory.t_ns[key].astype(np.float64) * 1e-9,
-        still_heading_noise(trajectory.t_ns, odometry, bp.bias.min_still_s),
+        still_heading_noise(trajectory.t_ns, odometry, bp.bias.min_still_s)
+        if bp.bias_check
+        else None,
     )
     solved = time.perf_counter()
     corrected = carry(poses, key, graph.poses)

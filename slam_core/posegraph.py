@@ -92,12 +92,18 @@ def edge_errors(poses: np.ndarray, edges: Edges) -> np.ndarray:
     return r
 
 
-def edge_weights(poses: np.ndarray, edges: Edges, phi: float) -> np.ndarray:
-    """(E,) kernel weights at ``poses``: 1 for plain edges; DCS ``s^2``, ``s = min(1,
-    2 phi / (phi + chi2))``, for robust edges (an edge with weight < 0.5 is "switched off")."""
+def dcs_scales(poses: np.ndarray, edges: Edges, phi: float) -> tuple[np.ndarray, np.ndarray]:
+    """(E,) each edge's chi2 at ``poses`` and its DCS scale ``s = min(1, 2 phi / (phi +
+    chi2))`` (meaningful for the robust edges)."""
     r = edge_errors(poses, edges)
     chi2 = np.einsum("ea,eab,eb->e", r, edges.info, r)
-    s = np.minimum(1.0, 2.0 * phi / (phi + chi2))
+    return chi2, np.minimum(1.0, 2.0 * phi / (phi + chi2))
+
+
+def edge_weights(poses: np.ndarray, edges: Edges, phi: float) -> np.ndarray:
+    """(E,) kernel weights at ``poses``: 1 for plain edges; DCS ``s^2`` (``dcs_scales``) for
+    robust edges (an edge with weight < 0.5 is "switched off")."""
+    _, s = dcs_scales(poses, edges, phi)
     return np.where(edges.robust, s * s, 1.0)
 
 

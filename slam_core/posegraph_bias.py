@@ -10,7 +10,7 @@ loops can absorb what the constant bias does not model, and on it the cost is fl
 bias. So the check rebuilds the chain with yaw steps from the gyro's angle random walk
 (measured where the vehicle stands still: ``still_heading_noise``), profiles the graph's
 cost over the bias (each bias: the odometry re-integrated, the graph solved from the
-previous solution, loops under their robust kernel), and takes the profile's minimum
+loop-closed poses, loops under their robust kernel), and takes the profile's minimum
 instead of the filter's fit only when the fit is rejected by a likelihood-ratio test
 (the cost at the fit exceeds the minimum by more than a chi-square quantile, 1 degree of
 freedom). Near the truth the profile is no better than the fit (the gyro's heading
@@ -176,7 +176,5 @@ def _gyro_yaw_noise(
 def _robust_cost(x: np.ndarray, edges: pg.Edges, phi: float) -> float:
     """The graph's chi-square at ``x``, loops under DCS (as switchable constraints:
     ``s^2 chi2 + phi (1 - s)^2``)."""
-    r = pg.edge_errors(x, edges)
-    chi2 = np.einsum("ea,eab,eb->e", r, edges.info, r)
-    s = np.minimum(1.0, 2.0 * phi / (phi + chi2))
+    chi2, s = pg.dcs_scales(x, edges, phi)
     return float(np.where(edges.robust, s * s * chi2 + phi * (1.0 - s) ** 2, chi2).sum())

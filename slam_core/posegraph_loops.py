@@ -643,8 +643,7 @@ def optimise_keyframes(
         loops = [lp for lp, k in zip(candidates, keep, strict=True) if k]
         stats.rounds.append(int(keep[len(candidates) - len(new) :].sum()))
         edges = _with_loops(base, loops)
-        for phi in (*p.dcs_anneal, p.dcs_phi):
-            x = pg.solve(x, edges, phi)
+        x = _solve_annealed(x, edges, p)
     stats.accepted = len(loops)
     checked = None
     if p.bias_check and calibration is not None and loops and gyro_noise is not None:
@@ -664,8 +663,7 @@ def optimise_keyframes(
             odometry = calibrated_odometry(raw_odometry, t_s, *calibration)
             base = sequential_edges(scans.at(x), p, odometry)
             edges = _with_loops(base, loops)
-            for phi in (*p.dcs_anneal, p.dcs_phi):
-                x = pg.solve(x, edges, phi)
+            x = _solve_annealed(x, edges, p)
     if calibration is not None and not loops:
         # no loop was solved: the calibrated chain alone
         edges = base
@@ -676,6 +674,13 @@ def optimise_keyframes(
     w = pg.edge_weights(x, edges, p.dcs_phi)
     n_active = int((w[edges.robust] > 0.5).sum())
     return BackendResult(x, edges, loops, stats, n_active, calibration, measured, checked)
+
+
+def _solve_annealed(x: np.ndarray, edges: pg.Edges, p: BackendParams) -> np.ndarray:
+    """The graph solved with the loops' DCS parameter annealed down to ``dcs_phi``."""
+    for phi in (*p.dcs_anneal, p.dcs_phi):
+        x = pg.solve(x, edges, phi)
+    return x
 
 
 def anchored(corrected: np.ndarray, reference: np.ndarray, weights: np.ndarray) -> np.ndarray:
