@@ -31,7 +31,13 @@ ENV PATH=/opt/venv/bin:$PATH \
     SLAM_REDIS_URL=redis://redis:6379/0
 USER slam
 WORKDIR /home/slam
+# Compile the numba kernels into NUMBA_CACHE_DIR at build time, so that a fresh container's
+# first job does not spend ~20 s of CPU on it: a short drive with stereo and a good gyro
+# runs every stage a job runs (filter, back end, texture, frames, video).
+RUN slam synth /tmp/warm --duration 20 --seed 1 --gyro-bias-deg-h 10 --quiet \
+    && slam run /tmp/warm --out /tmp/warm-out > /dev/null \
+    && rm -rf /tmp/warm /tmp/warm-out
 EXPOSE 8000
 HEALTHCHECK --interval=10s --timeout=5s --start-period=20s --retries=3 \
-    CMD ["/opt/venv/bin/python", "-c", "import urllib.request, sys; urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=4)"]
+    CMD ["bash", "-c", "exec 3<>/dev/tcp/127.0.0.1/8000 && printf 'GET /healthz HTTP/1.0\\r\\n\\r\\n' >&3 && read -r -t 4 status <&3 && [[ $status == *' 200 '* ]]"]
 CMD ["/opt/venv/bin/uvicorn", "--factory", "service.main:create_app", "--host", "0.0.0.0", "--port", "8000"]

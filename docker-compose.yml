@@ -54,8 +54,10 @@ services:
       redis:
         condition: service_healthy
     healthcheck:
-      test: ["CMD", "/opt/venv/bin/python", "-c",
-             "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=4)"]
+      # bash's /dev/tcp, not a Python interpreter started every 5 s: the same /readyz probe
+      # (Redis and storage reachable) for a few milliseconds of CPU.
+      test: ["CMD", "bash", "-c",
+             "exec 3<>/dev/tcp/127.0.0.1/8000 && printf 'GET /readyz HTTP/1.0\\r\\nHost: localhost\\r\\n\\r\\n' >&3 && read -r -t 4 status <&3 && [[ $$status == *' 200 '* ]]"]
       interval: 5s
       timeout: 5s
       retries: 30

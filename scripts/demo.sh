@@ -46,11 +46,13 @@ echo "== the stack is up after ${SECONDS} s"
 
 # Inside the image: the generator's stage lines (its JSON report stays in the drive's
 # synth.json), then the job's progress, then the errors against the ground truth.
-echo "== generating a ${DURATION} s drive with stereo images (the first pair waits about a minute for numba to compile the renderer)"
+echo "== generating a ${DURATION} s drive with stereo images"
 docker compose run --rm -T --no-deps --user "$(id -u):$(id -g)" \
     -e NUMBA_CACHE_DIR=/tmp/numba -e MPLCONFIGDIR=/tmp/mpl -e HOME=/tmp \
     -v "$OUT:/out" --entrypoint /bin/sh api -c "
     set -e
+    # The image's numba cache belongs to its own user; a copy keeps the kernels compiled.
+    cp -r /home/slam/.cache/numba /tmp/numba 2>/dev/null || true
     t0=\$(date +%s)
     { slam synth /tmp/demo-drive --duration $DURATION --seed 3 || touch /tmp/synth-failed; } \\
         | grep --line-buffered '^synth:' || true
