@@ -113,6 +113,7 @@ def backend_row(args: argparse.Namespace, name: str, seed: int) -> dict[str, Any
         "loop_err_p90": float(np.percentile(errs, 90)) if errs.size else None,
         "off_0_1m": int((errs > 0.1).sum()),
         "seconds": c.seconds,
+        "calibration": c.graph.calibration,
     }
 
 
@@ -124,8 +125,14 @@ def line(r: dict[str, Any]) -> str:
         f"SLAM {r['slam'][0]:6.3f}/{r['slam'][1]:6.3f}  kept {s['accepted']:>3}/{r['active']:>3} "
         f"of {s['matched']:>4} (weak {s['rejected_weak']}, amb {s['rejected_ambiguous']}, "
         f"mah {s['rejected_mahalanobis']}, inc {s['rejected_inconsistent']})  "
-        f"loop err max {err} >0.1m {r['off_0_1m']}  {r['seconds']:.1f} s"
+        f"loop err max {err} >0.1m {r['off_0_1m']}  {r['seconds']:.1f} s{calibration(r)}"
     )
+
+
+def calibration(r: dict[str, Any]) -> str:
+    """The odometry's calibration, if the back end made one (scale, gyro bias deg/s)."""
+    cal = r.get("calibration")
+    return "" if cal is None else f"  scale {cal[0]:.4f} bias {np.degrees(cal[1]):.4f} deg/s"
 
 
 def cmd_backend(args: argparse.Namespace) -> None:

@@ -116,6 +116,19 @@ class BackendParams:
     # only where the loops reject it (a filter that lost its heading)
     bias_check: bool = False
     bias: BiasCheckParams = field(default_factory=BiasCheckParams)
+    # ... or calibrated after the loops are solved, to the loop-closed keyframes (a filter
+    # that broke its map gives a wrong fit, the loop-closed graph does not), then the
+    # graph solved again with the calibrated odometry's edges at its own noise:
+    # ``recal_sigma_xy`` m plus ``recal_frac`` of the step, ``recal_sigma_yaw_deg``
+    recalibrate: bool = False
+    recal_sigma_xy: float = 0.002
+    recal_frac: float = 0.01
+    recal_sigma_yaw_deg: float = 2.0
+    recal_yaw_frac: float = 0.05
+    recal_yaw_rw: float = 0.0  # rad per sqrt(s)
+    recal_rounds: int = 0  # rounds of loop detection after it
+    recal_retest: bool = False  # ... matching again the pairs tested before it
+    recal_restart: bool = False  # ... from the filter's poses without the loops
     seq_edges: bool = True  # chain the filter's steps (without: odometry and loops only)
     # --- uncertainty along the chain (gating) ------------------------------------------
     chain_q_xy: float = 0.05**2  # m^2 per metre of path
@@ -337,12 +350,45 @@ def sequential_edges(
     if p.seq_edges or odometry is None:
         edges.extend(np.arange(n - 1), np.arange(1, n), z, info, pg.SEQUENTIAL)
     if odometry is not None:
-        zo = se2.between(odometry[:-1], odometry[1:])
-        sxy = p.odo_sigma_xy + p.odo_frac * np.hypot(zo[:, 0], zo[:, 1])
-        syaw = math.radians(p.odo_sigma_yaw_deg) + p.odo_yaw_frac * np.abs(zo[:, 2])
-        oinfo = pg.informations(sxy**2, syaw**2)
-        edges.extend(np.arange(n - 1), np.arange(1, n), zo, oinfo, pg.ODOMETRY)
+        edges = _joined(edges, odometry_edges(odometry, p))
     return edges
+
+
+def odometry_edges(
+    odometry: np.ndarray, params: BackendParams, dt: np.ndarray | None = None
+) -> pg.Edges:
+    """Edges ``k -> k + 1``: the odometry's (K, 3) steps, std ``odo_sigma_xy`` plus
+    ``odo_frac`` of the step and ``odo_sigma_yaw_deg`` plus ``odo_yaw_frac`` of the turn;
+    for odometry calibrated after the loops (``dt`` (K-1,) the steps' durations, s) the
+    ``recal_*`` ones, the heading a random walk of ``recal_yaw_rw`` rad/sqrt(s) (a gyro's
+    noise, once its bias is gone, grows with time, not with the turn)."""
+    p = params
+    n = odometry.shape[0]
+    zo = se2.between(odometry[:-1], odometry[1:])
+    length = np.hypot(zo[:, 0], zo[:, 1])
+    if dt is None:
+        sxy = p.odo_sigma_xy + p.odo_frac * length
+        syaw = math.radians(p.odo_sigma_yaw_deg) + p.odo_yaw_frac * np.abs(zo[:, 2])
+    else:
+        sxy = p.recal_sigma_xy + p.recal_frac * length
+        syaw = np.sqrt(math.radians(p.recal_sigma_yaw_deg) ** 2 + p.recal_yaw_rw**2 * dt)
+        syaw = syaw + p.recal_yaw_frac * np.abs(zo[:, 2])
+    edges = pg.Edges()
+    edges.extend(
+        np.arange(n - 1), np.arange(1, n), zo, pg.informations(sxy**2, syaw**2), pg.ODOMETRY
+    )
+    return edges
+
+
+def _joined(a: pg.Edges, b: pg.Edges) -> pg.Edges:
+    cat = np.concatenate
+    return pg.Edges(
+        cat([a.i, b.i]),
+        cat([a.j, b.j]),
+        cat([a.z, b.z]),
+        cat([a.info, b.info]),
+        cat([a.kind, b.kind]),
+    )
 
 
 def _refine_steps(
@@ -628,22 +674,47 @@ def optimise_keyframes(
     queries = np.unique(np.searchsorted(dist, np.arange(0.0, dist[-1] + 1e-9, p.query_spacing)))
     queries = queries[queries < x.shape[0]]
     edges = base
-    for _ in range(p.rounds):
-        submaps = Submaps(scans.at(x), dist, p)
-        anchors = np.array([q for lp in loops for q in (lp.i, lp.j)], dtype=np.int64)
-        to_anchor = effective_travel(dist, anchors)
-        new = _detect(x, points, dist, to_anchor, queries, submaps, tested, stats, p)
-        if not new:
-            stats.rounds.append(0)
-            break
-        candidates = loops + new
-        keep = consistent_set(candidates, x, dist, p)
-        stats.inconsistent += int((~keep[len(loops) :]).sum())
-        # a loop kept in an earlier round stays unless the new set contradicts it
-        loops = [lp for lp, k in zip(candidates, keep, strict=True) if k]
-        stats.rounds.append(int(keep[len(candidates) - len(new) :].sum()))
+
+    def close(
+        x: np.ndarray, base: pg.Edges, loops: list[Loop], edges: pg.Edges, rounds: int
+    ) -> tuple[np.ndarray, list[Loop], pg.Edges]:
+        for _ in range(rounds):
+            submaps = Submaps(scans.at(x), dist, p)
+            anchors = np.array([q for lp in loops for q in (lp.i, lp.j)], dtype=np.int64)
+            to_anchor = effective_travel(dist, anchors)
+            new = _detect(x, points, dist, to_anchor, queries, submaps, tested, stats, p)
+            if not new:
+                stats.rounds.append(0)
+                break
+            candidates = loops + new
+            keep = consistent_set(candidates, x, dist, p)
+            stats.inconsistent += int((~keep[len(loops) :]).sum())
+            # a loop kept in an earlier round stays unless the new set contradicts it
+            loops = [lp for lp, k in zip(candidates, keep, strict=True) if k]
+            stats.rounds.append(int(keep[len(candidates) - len(new) :].sum()))
+            edges = _with_loops(base, loops)
+            x = _solve_annealed(x, edges, p)
+        return x, loops, edges
+
+    x, loops, edges = close(x, base, loops, edges, p.rounds)
+    if p.recalibrate and raw_odometry is not None and t_s is not None and loops:
+        # the calibration fitted to the loop-closed keyframes, its chain re-solved
+        calibration = odometry_calibration(raw_odometry, x, t_s, p.calibration_chord)
+        odometry = calibrated_odometry(raw_odometry, t_s, *calibration)
+        steps = base.kind != pg.ODOMETRY
+        kept = pg.Edges(
+            base.i[steps], base.j[steps], base.z[steps], base.info[steps], base.kind[steps]
+        )
+        base = _joined(kept, odometry_edges(odometry, p, np.diff(t_s)))
         edges = _with_loops(base, loops)
         x = _solve_annealed(x, edges, p)
+        if p.recal_retest:
+            tested.clear()
+        if p.recal_restart:  # loops found afresh on the calibrated chain
+            tested.clear()
+            loops = []
+            x = np.asarray(poses, dtype=np.float64).copy()
+        x, loops, edges = close(x, base, loops, edges, p.recal_rounds)
     stats.accepted = len(loops)
     checked = None
     if p.bias_check and calibration is not None and loops and gyro_noise is not None:
