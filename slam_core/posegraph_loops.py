@@ -118,14 +118,17 @@ class BackendParams:
     bias: BiasCheckParams = field(default_factory=BiasCheckParams)
     # ... or calibrated after the loops are solved, to the loop-closed keyframes (a filter
     # that broke its map gives a wrong fit, the loop-closed graph does not), then the
-    # graph solved again with the calibrated odometry's edges at its own noise:
-    # ``recal_sigma_xy`` m plus ``recal_frac`` of the step, ``recal_sigma_yaw_deg``
+    # graph solved again with the calibrated odometry's edges at its own noise: a step's
+    # translation ``recal_sigma_xy`` m plus ``recal_frac`` of it (a wheel's white noise
+    # once its scale is gone), its heading ``recal_sigma_yaw_deg`` plus a random walk of
+    # ``recal_yaw_rw`` rad/sqrt(s) (a gyro's noise once its bias is gone grows with time,
+    # not with the turn) plus ``recal_yaw_frac`` of the turn
     recalibrate: bool = False
     recal_sigma_xy: float = 0.002
-    recal_frac: float = 0.01
-    recal_sigma_yaw_deg: float = 2.0
-    recal_yaw_frac: float = 0.05
-    recal_yaw_rw: float = 0.0  # rad per sqrt(s)
+    recal_frac: float = 0.005
+    recal_sigma_yaw_deg: float = 0.05
+    recal_yaw_rw: float = 0.002
+    recal_yaw_frac: float = 0.0
     recal_rounds: int = 0  # rounds of loop detection after it
     recal_retest: bool = False  # ... matching again the pairs tested before it
     recal_restart: bool = False  # ... from the filter's poses without the loops
@@ -205,8 +208,15 @@ class BackendParams:
             # filter that may break its map in tight rooms, so a wider uncertainty; long
             # plain corridors make true loops look ambiguous, so a looser second-peak test
             # (0.9: ACES 0.164/0.145/0.145 -> 0.130/0.104/0.122 m over drift seeds 0-2,
-            # Intel unchanged within 0.004 m; PCM and the gate catch what it lets through)
+            # Intel unchanged within 0.004 m; PCM and the gate catch what it lets through).
+            # Corridors walked once are bent by the steps' heading, so the odometry is
+            # calibrated after the loops and carries the heading and distance at its own
+            # noise, and the steps' covariance is taken at temperature 2 (at 1 it is
+            # overconfident against the reference: 0.4 deg rms step heading errors):
+            # ACES 0.130/0.104/0.122 -> 0.076/0.049/0.068 m (bench/RESULTS.md, session 8)
             scaled.update(
+                recalibrate=True,
+                match_temperature=2.0,
                 max_second=0.9,
                 seq_refine=True,
                 chain_q_xy=0.1**2,

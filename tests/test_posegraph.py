@@ -311,6 +311,32 @@ def test_revisit_drive_with_the_calibrated_odometry_chain() -> None:
     np.testing.assert_allclose(result.poses[0], estimate[0], atol=1e-2)
 
 
+def test_odometry_calibrated_to_the_loop_closed_graph_not_to_a_drifting_filter() -> None:
+    """A laser log's odometry (2 % long, a 0.002 rad/s gyro bias) and a filter whose
+    heading drifts (0.01 deg/m: 2.8 m off on its return): fitted to the filter the gyro
+    bias is off by the filter's drift; ``recalibrate`` fits it to the loop-closed
+    keyframes instead, and the graph solved again on that odometry is closer to the truth
+    (the scale only to 1 %: the lattice's streets have nothing along them, so the first
+    solve took its distances from the uncalibrated odometry)."""
+    truth, drifted, points = _lattice_drive()
+    dt = 0.5
+    t_s = np.arange(truth.shape[0]) * dt
+    bias = 0.002
+    odometry = _odometry_of(truth, 1.02, bias, dt)
+    _, from_filter = po.odometry_calibration(odometry, drifted, t_s, 20.0)
+    assert abs(from_filter - bias) > 0.1 * bias
+    plain = pl.BackendParams()
+    recal = dataclasses.replace(plain, recalibrate=True, recal_yaw_rw=0.0005, recal_yaw_frac=0.0)
+    scans = pm.KeyframeScans(drifted, points, np.zeros(2))
+    before = pl.optimise_keyframes(scans, plain, odometry, t_s)
+    after = pl.optimise_keyframes(scans, recal, odometry, t_s)
+    assert before.calibration is None and after.calibration is not None
+    scale, fitted = after.calibration
+    assert abs(scale * 1.02 - 1.0) < 1e-2
+    assert abs(fitted - bias) < 0.02 * bias
+    assert _rmse(after.poses, truth) < 0.95 * _rmse(before.poses, truth)
+
+
 # --- the lidar's measurement of the odometry's scale ------------------------------------
 def _noisy_scans(poses: np.ndarray, walls: np.ndarray, seed: int) -> list[np.ndarray]:
     """Scans from ``poses`` with 2 cm of range noise."""
