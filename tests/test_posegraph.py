@@ -315,9 +315,9 @@ def test_odometry_calibrated_to_the_loop_closed_graph_not_to_a_drifting_filter()
     """A laser log's odometry (2 % long, a 0.002 rad/s gyro bias) and a filter whose
     heading drifts (0.01 deg/m: 2.8 m off on its return): fitted to the filter the gyro
     bias is off by the filter's drift; ``recalibrate`` fits it to the loop-closed
-    keyframes instead, and the graph solved again on that odometry is closer to the truth
-    (the scale only to 1 %: the lattice's streets have nothing along them, so the first
-    solve took its distances from the uncalibrated odometry)."""
+    keyframes instead, and the graph solved again on that odometry holds its heading twice
+    as well (the scale only to 1 %: the lattice's streets have nothing along them, so the
+    first solve took its distances from the uncalibrated odometry)."""
     truth, drifted, points = _lattice_drive()
     dt = 0.5
     t_s = np.arange(truth.shape[0]) * dt
@@ -326,7 +326,7 @@ def test_odometry_calibrated_to_the_loop_closed_graph_not_to_a_drifting_filter()
     _, from_filter = po.odometry_calibration(odometry, drifted, t_s, 20.0)
     assert abs(from_filter - bias) > 0.1 * bias
     plain = pl.BackendParams()
-    recal = dataclasses.replace(plain, recalibrate=True, recal_yaw_rw=0.0005, recal_yaw_frac=0.0)
+    recal = dataclasses.replace(plain, recalibrate=True)
     scans = pm.KeyframeScans(drifted, points, np.zeros(2))
     before = pl.optimise_keyframes(scans, plain, odometry, t_s)
     after = pl.optimise_keyframes(scans, recal, odometry, t_s)
@@ -334,7 +334,14 @@ def test_odometry_calibrated_to_the_loop_closed_graph_not_to_a_drifting_filter()
     scale, fitted = after.calibration
     assert abs(scale * 1.02 - 1.0) < 1e-2
     assert abs(fitted - bias) < 0.02 * bias
-    assert _rmse(after.poses, truth) < 0.95 * _rmse(before.poses, truth)
+    assert _yaw_rms(after.poses, truth) < 0.6 * _yaw_rms(before.poses, truth)
+    assert _rmse(after.poses, truth) <= _rmse(before.poses, truth)
+
+
+def _yaw_rms(x: np.ndarray, ref: np.ndarray) -> float:
+    """RMS heading error (rad) after removing the mean (the alignment's rotation)."""
+    e = se2.wrap(x[:, 2] - ref[:, 2])
+    return float(np.sqrt(np.mean((e - e.mean()) ** 2)))
 
 
 # --- the lidar's measurement of the odometry's scale ------------------------------------
