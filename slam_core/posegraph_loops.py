@@ -129,9 +129,6 @@ class BackendParams:
     recal_sigma_yaw_deg: float = 0.05
     recal_yaw_rw: float = 0.002
     recal_yaw_frac: float = 0.0
-    recal_rounds: int = 0  # rounds of loop detection after it
-    recal_retest: bool = False  # ... matching again the pairs tested before it
-    recal_restart: bool = False  # ... from the filter's poses without the loops
     seq_edges: bool = True  # chain the filter's steps (without: odometry and loops only)
     # --- uncertainty along the chain (gating) ------------------------------------------
     chain_q_xy: float = 0.05**2  # m^2 per metre of path
@@ -684,31 +681,27 @@ def optimise_keyframes(
     queries = np.unique(np.searchsorted(dist, np.arange(0.0, dist[-1] + 1e-9, p.query_spacing)))
     queries = queries[queries < x.shape[0]]
     edges = base
-
-    def close(
-        x: np.ndarray, base: pg.Edges, loops: list[Loop], edges: pg.Edges, rounds: int
-    ) -> tuple[np.ndarray, list[Loop], pg.Edges]:
-        for _ in range(rounds):
-            submaps = Submaps(scans.at(x), dist, p)
-            anchors = np.array([q for lp in loops for q in (lp.i, lp.j)], dtype=np.int64)
-            to_anchor = effective_travel(dist, anchors)
-            new = _detect(x, points, dist, to_anchor, queries, submaps, tested, stats, p)
-            if not new:
-                stats.rounds.append(0)
-                break
-            candidates = loops + new
-            keep = consistent_set(candidates, x, dist, p)
-            stats.inconsistent += int((~keep[len(loops) :]).sum())
-            # a loop kept in an earlier round stays unless the new set contradicts it
-            loops = [lp for lp, k in zip(candidates, keep, strict=True) if k]
-            stats.rounds.append(int(keep[len(candidates) - len(new) :].sum()))
-            edges = _with_loops(base, loops)
-            x = _solve_annealed(x, edges, p)
-        return x, loops, edges
-
-    x, loops, edges = close(x, base, loops, edges, p.rounds)
+    for _ in range(p.rounds):
+        submaps = Submaps(scans.at(x), dist, p)
+        anchors = np.array([q for lp in loops for q in (lp.i, lp.j)], dtype=np.int64)
+        to_anchor = effective_travel(dist, anchors)
+        new = _detect(x, points, dist, to_anchor, queries, submaps, tested, stats, p)
+        if not new:
+            stats.rounds.append(0)
+            break
+        candidates = loops + new
+        keep = consistent_set(candidates, x, dist, p)
+        stats.inconsistent += int((~keep[len(loops) :]).sum())
+        # a loop kept in an earlier round stays unless the new set contradicts it
+        loops = [lp for lp, k in zip(candidates, keep, strict=True) if k]
+        stats.rounds.append(int(keep[len(candidates) - len(new) :].sum()))
+        edges = _with_loops(base, loops)
+        x = _solve_annealed(x, edges, p)
+    stats.accepted = len(loops)
     if p.recalibrate and raw_odometry is not None and t_s is not None and loops:
-        # the calibration fitted to the loop-closed keyframes, its chain re-solved
+        # the calibration fitted to the loop-closed keyframes, its chain re-solved (more
+        # rounds of detection after it, or afresh from the filter's poses, found no
+        # better loops on ACES: bench/RESULTS.md, session 8)
         calibration = odometry_calibration(raw_odometry, x, t_s, p.calibration_chord)
         odometry = calibrated_odometry(raw_odometry, t_s, *calibration)
         steps = base.kind != pg.ODOMETRY
@@ -718,14 +711,6 @@ def optimise_keyframes(
         base = _joined(kept, odometry_edges(odometry, p, np.diff(t_s)))
         edges = _with_loops(base, loops)
         x = _solve_annealed(x, edges, p)
-        if p.recal_retest:
-            tested.clear()
-        if p.recal_restart:  # loops found afresh on the calibrated chain
-            tested.clear()
-            loops = []
-            x = np.asarray(poses, dtype=np.float64).copy()
-        x, loops, edges = close(x, base, loops, edges, p.recal_rounds)
-    stats.accepted = len(loops)
     checked = None
     if p.bias_check and calibration is not None and loops and gyro_noise is not None:
         assert raw_odometry is not None and t_s is not None  # calibration needs them
