@@ -116,6 +116,19 @@ class BackendParams:
     # only where the loops reject it (a filter that lost its heading)
     bias_check: bool = False
     bias: BiasCheckParams = field(default_factory=BiasCheckParams)
+    # ... or calibrated after the loops are solved, to the loop-closed keyframes (a filter
+    # that broke its map gives a wrong fit, the loop-closed graph does not), then the
+    # graph solved again with the calibrated odometry's edges at its own noise: a step's
+    # translation ``recal_sigma_xy`` m plus ``recal_frac`` of it (a wheel's white noise
+    # once its scale is gone), its heading ``recal_sigma_yaw_deg`` plus a random walk of
+    # ``recal_yaw_rw`` rad/sqrt(s) (a gyro's noise once its bias is gone grows with time,
+    # not with the turn) plus ``recal_yaw_frac`` of the turn
+    recalibrate: bool = False
+    recal_sigma_xy: float = 0.002
+    recal_frac: float = 0.005
+    recal_sigma_yaw_deg: float = 0.05
+    recal_yaw_rw: float = 0.002
+    recal_yaw_frac: float = 0.0
     seq_edges: bool = True  # chain the filter's steps (without: odometry and loops only)
     # --- uncertainty along the chain (gating) ------------------------------------------
     chain_q_xy: float = 0.05**2  # m^2 per metre of path
@@ -192,8 +205,15 @@ class BackendParams:
             # filter that may break its map in tight rooms, so a wider uncertainty; long
             # plain corridors make true loops look ambiguous, so a looser second-peak test
             # (0.9: ACES 0.164/0.145/0.145 -> 0.130/0.104/0.122 m over drift seeds 0-2,
-            # Intel unchanged within 0.004 m; PCM and the gate catch what it lets through)
+            # Intel unchanged within 0.004 m; PCM and the gate catch what it lets through).
+            # Corridors walked once are bent by the steps' heading, so the odometry is
+            # calibrated after the loops and carries the heading and distance at its own
+            # noise, and the steps' covariance is taken at temperature 2 (at 1 it is
+            # overconfident against the reference: 0.4 deg rms step heading errors):
+            # ACES 0.130/0.104/0.122 -> 0.076/0.049/0.068 m (bench/RESULTS.md, session 8)
             scaled.update(
+                recalibrate=True,
+                match_temperature=2.0,
                 max_second=0.9,
                 seq_refine=True,
                 chain_q_xy=0.1**2,
@@ -337,12 +357,45 @@ def sequential_edges(
     if p.seq_edges or odometry is None:
         edges.extend(np.arange(n - 1), np.arange(1, n), z, info, pg.SEQUENTIAL)
     if odometry is not None:
-        zo = se2.between(odometry[:-1], odometry[1:])
-        sxy = p.odo_sigma_xy + p.odo_frac * np.hypot(zo[:, 0], zo[:, 1])
-        syaw = math.radians(p.odo_sigma_yaw_deg) + p.odo_yaw_frac * np.abs(zo[:, 2])
-        oinfo = pg.informations(sxy**2, syaw**2)
-        edges.extend(np.arange(n - 1), np.arange(1, n), zo, oinfo, pg.ODOMETRY)
+        edges = _joined(edges, odometry_edges(odometry, p))
     return edges
+
+
+def odometry_edges(
+    odometry: np.ndarray, params: BackendParams, dt: np.ndarray | None = None
+) -> pg.Edges:
+    """Edges ``k -> k + 1``: the odometry's (K, 3) steps, std ``odo_sigma_xy`` plus
+    ``odo_frac`` of the step and ``odo_sigma_yaw_deg`` plus ``odo_yaw_frac`` of the turn;
+    for odometry calibrated after the loops (``dt`` (K-1,) the steps' durations, s) the
+    ``recal_*`` ones, the heading a random walk of ``recal_yaw_rw`` rad/sqrt(s) (a gyro's
+    noise, once its bias is gone, grows with time, not with the turn)."""
+    p = params
+    n = odometry.shape[0]
+    zo = se2.between(odometry[:-1], odometry[1:])
+    length = np.hypot(zo[:, 0], zo[:, 1])
+    if dt is None:
+        sxy = p.odo_sigma_xy + p.odo_frac * length
+        syaw = math.radians(p.odo_sigma_yaw_deg) + p.odo_yaw_frac * np.abs(zo[:, 2])
+    else:
+        sxy = p.recal_sigma_xy + p.recal_frac * length
+        syaw = np.sqrt(math.radians(p.recal_sigma_yaw_deg) ** 2 + p.recal_yaw_rw**2 * dt)
+        syaw = syaw + p.recal_yaw_frac * np.abs(zo[:, 2])
+    edges = pg.Edges()
+    edges.extend(
+        np.arange(n - 1), np.arange(1, n), zo, pg.informations(sxy**2, syaw**2), pg.ODOMETRY
+    )
+    return edges
+
+
+def _joined(a: pg.Edges, b: pg.Edges) -> pg.Edges:
+    cat = np.concatenate
+    return pg.Edges(
+        cat([a.i, b.i]),
+        cat([a.j, b.j]),
+        cat([a.z, b.z]),
+        cat([a.info, b.info]),
+        cat([a.kind, b.kind]),
+    )
 
 
 def _refine_steps(
@@ -645,6 +698,19 @@ def optimise_keyframes(
         edges = _with_loops(base, loops)
         x = _solve_annealed(x, edges, p)
     stats.accepted = len(loops)
+    if p.recalibrate and raw_odometry is not None and t_s is not None and loops:
+        # the calibration fitted to the loop-closed keyframes, its chain re-solved (more
+        # rounds of detection after it, or afresh from the filter's poses, found no
+        # better loops on ACES: bench/RESULTS.md, session 8)
+        calibration = odometry_calibration(raw_odometry, x, t_s, p.calibration_chord)
+        odometry = calibrated_odometry(raw_odometry, t_s, *calibration)
+        steps = base.kind != pg.ODOMETRY
+        kept = pg.Edges(
+            base.i[steps], base.j[steps], base.z[steps], base.info[steps], base.kind[steps]
+        )
+        base = _joined(kept, odometry_edges(odometry, p, np.diff(t_s)))
+        edges = _with_loops(base, loops)
+        x = _solve_annealed(x, edges, p)
     checked = None
     if p.bias_check and calibration is not None and loops and gyro_noise is not None:
         assert raw_odometry is not None and t_s is not None  # calibration needs them
