@@ -90,11 +90,61 @@ def line_normals(
     is a line (its normal means something)."""
     k = min(p.neighbours, points.shape[0])
     d, idx = tree.query(points, k=k)
-    nb = points[idx] - points[idx].mean(axis=1, keepdims=True)
+    near = points[idx]
+    nb = near - near.mean(axis=1, keepdims=True)
     cov = np.einsum("pki,pkj->pij", nb, nb) / k
     w, v = np.linalg.eigh(cov)
     flat = w[:, 0] / np.maximum(w[:, 1], 1e-12)
     return v[:, :, 0], (flat < p.max_flatness) & (d[:, -1] < p.neighbour_reach)
+
+
+class _Cloud:
+    """A cloud (P, 2) and what a registration needs of it as the target (its KD-tree) or
+    as the source (its normals), each made on first use: a keyframe's cloud serves every
+    pair it is in and, placed by the same poses, the screening and the first full round.
+    Threads may share one: two that make the same part at once store equal arrays."""
+
+    def __init__(self, points: np.ndarray, p: LidarScaleParams) -> None:
+        self.points = points
+        self._p = p
+        self._tree: cKDTree | None = None
+        self._normals: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    def tree(self) -> cKDTree:
+        if self._tree is None:
+            self._tree = cKDTree(self.points)
+        return self._tree
+
+    @property
+    def normals(self) -> tuple[np.ndarray, np.ndarray]:
+        """``line_normals`` of the points."""
+        if self._normals is None:
+            self._normals = line_normals(self.points, cKDTree(self.points), self._p)
+        return self._normals
+
+
+class _Clouds:
+    """The keyframes' clouds (``cloud_around``) as placed in ``scans``, each built on its
+    first use and shared by the pairs (and threads) of a round."""
+
+    def __init__(self, scans: PlacedScans, dist: np.ndarray, p: LidarScaleParams) -> None:
+        self.scans = scans
+        self._dist = dist
+        self._p = p
+        self._made: dict[int, _Cloud | None] = {}
+
+    def around(self, k: int) -> _Cloud | None:
+        """Keyframe ``k``'s cloud; ``None`` below ``min_points``."""
+        if k not in self._made:
+            cloud = cloud_around(self.scans, self._dist, k, self._p)
+            self._made[k] = None if cloud is None else _Cloud(cloud, self._p)
+        return self._made[k]
+
+    def keep(self, keyframes: np.ndarray) -> None:
+        """Forget the clouds of all other keyframes (``keyframes`` (N,) int)."""
+        wanted = set(keyframes.tolist())
+        self._made = {k: c for k, c in self._made.items() if k in wanted}
 
 
 def register(
@@ -113,8 +163,20 @@ def register(
     street end there); with ``screen`` only that first iteration (the guess and its
     information). Normals are the source's: its cloud is the nearer view of the surfaces
     both see, so the denser."""
-    tree = cKDTree(dst)
-    normals, ok = line_normals(src, cKDTree(src), p)
+    return _icp(_Cloud(src, p), _Cloud(dst, p), guess, p, along, screen)
+
+
+def _icp(
+    source: _Cloud,
+    target: _Cloud,
+    guess: np.ndarray,
+    p: LidarScaleParams,
+    along: np.ndarray | None,
+    screen: bool,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """``register`` on the clouds' parts (made once per cloud)."""
+    src, dst, tree = source.points, target.points, target.tree
+    normals, ok = source.normals
     x = np.asarray(guess, dtype=np.float64).copy()
     h = np.zeros((3, 3))
     for it in range(p.iterations):
@@ -196,25 +258,29 @@ def lidar_scale(
     scale = 1.0
     with ThreadPoolExecutor(max(1, p.threads)) as pool:
 
-        def measured(placed: np.ndarray, screen: bool) -> list[tuple[tuple[int, int], _Chord]]:
-            scans = PlacedScans(placed, points)  # shared by the pairs (and threads)
-
+        def measured(clouds: _Clouds, screen: bool) -> list[tuple[tuple[int, int], _Chord]]:
             def one(km: tuple[int, int]) -> _Chord | None:
-                return _measure(scans, dist, km[0], km[1], p, screen)
+                return _measure(clouds, km[0], km[1], p, screen)
 
             todo = [(int(k), int(m)) for k, m in pairs]
             chords = pool.map(one, todo)
             return [(km, c) for km, c in zip(todo, chords, strict=True) if c is not None]
 
         # the pairs that see along the path, by their information at the guess; the most
-        # informative registered in full, with the clouds placed by each estimate
-        kept = measured(base, screen=True)
+        # informative registered in full, with the clouds placed by each estimate (the
+        # first by the guess: the screened clouds)
+        screened = _Clouds(PlacedScans(base, points), dist, p)
+        kept = measured(screened, screen=True)
         out.informative = len(kept)
         best = np.argsort(-np.array([c.info for _, c in kept]), kind="stable")[: p.round_pairs]
         pairs = np.array([km for km, _ in kept], dtype=np.int64).reshape(-1, 2)[np.sort(best)]
+        screened.keep(pairs.ravel())
         for _ in range(p.rounds + 1):
-            placed = base if scale == 1.0 else calibrated_odometry(odometry, t_s, scale, bias)
-            kept = measured(placed, screen=False)
+            clouds = screened
+            if scale != 1.0:
+                placed = calibrated_odometry(odometry, t_s, scale, bias)
+                clouds = _Clouds(PlacedScans(placed, points), dist, p)
+            kept = measured(clouds, screen=False)
             if len(kept) < p.min_pairs:
                 return LidarScale(None, out.pairs, out.informative, out.rounds)
             along, info = np.array([c.along for _, c in kept]), np.array([c.info for _, c in kept])
@@ -233,8 +299,7 @@ class _Chord:
 
 
 def _measure(
-    scans: PlacedScans,
-    dist: np.ndarray,
+    clouds: _Clouds,
     k: int,
     m: int,
     p: LidarScaleParams,
@@ -242,12 +307,15 @@ def _measure(
 ) -> _Chord | None:
     """Pair (k, m) registered (``screen``: its first iteration only), if it sees along
     the path."""
-    z_odo = se2.between(scans.poses[k], scans.poses[m])
+    z_odo = se2.between(clouds.scans.poses[k], clouds.scans.poses[m])
     length = float(np.hypot(z_odo[0], z_odo[1]))
     if length <= 0.0:
         return None
     u = z_odo[:2] / length
-    got = _pair(scans, dist, k, m, z_odo, u, p, screen)
+    dst, src = clouds.around(k), clouds.around(m)
+    if dst is None or src is None:
+        return None
+    got = _icp(src, dst, z_odo, p, u, screen)
     if got is None:
         return None
     z, h = got
@@ -255,22 +323,6 @@ def _measure(
     if info < p.min_information:
         return None
     return _Chord(float(u @ z[:2]), length, min(info, p.max_information))
-
-
-def _pair(
-    scans: PlacedScans,
-    dist: np.ndarray,
-    k: int,
-    m: int,
-    guess: np.ndarray,
-    along: np.ndarray,
-    p: LidarScaleParams,
-    screen: bool,
-) -> tuple[np.ndarray, np.ndarray] | None:
-    dst, src = cloud_around(scans, dist, k, p), cloud_around(scans, dist, m, p)
-    if dst is None or src is None:
-        return None
-    return register(src, dst, guess, p, along, screen)
 
 
 def cloud_around(
