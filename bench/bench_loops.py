@@ -90,9 +90,11 @@ def with_overrides(bp: BackendParams, items: list[str]) -> BackendParams:
     for item in items:
         key, _, value = item.partition("=")
         v = json.loads(value)
-        if key.startswith("map_model."):
-            model = dataclasses.replace(bp.map_model, **{key[10:]: v})
-            bp = dataclasses.replace(bp, map_model=model)
+        if key.startswith(("map_model.", "lidar.")):  # a nested dataclass's field
+            part, _, sub = key.partition(".")
+            value = tuple(v) if isinstance(v, list) else v
+            nested = dataclasses.replace(getattr(bp, part), **{sub: value})
+            bp = dataclasses.replace(bp, **{part: nested})
         else:
             bp = dataclasses.replace(bp, **{key: tuple(v) if isinstance(v, list) else v})
     return bp

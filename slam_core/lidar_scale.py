@@ -118,9 +118,11 @@ class _Cloud:
 
     @property
     def normals(self) -> tuple[np.ndarray, np.ndarray]:
-        """``line_normals`` of the points."""
+        """(P, 2) ``line_normals`` of the points and (L,) the indices of those on a line
+        (the only ones a registration matches)."""
         if self._normals is None:
-            self._normals = line_normals(self.points, cKDTree(self.points), self._p)
+            normals, ok = line_normals(self.points, cKDTree(self.points), self._p)
+            self._normals = normals, np.flatnonzero(ok)
         return self._normals
 
 
@@ -176,20 +178,21 @@ def _icp(
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """``register`` on the clouds' parts (made once per cloud)."""
     src, dst, tree = source.points, target.points, target.tree
-    normals, ok = source.normals
+    normals, lines = source.normals
     x = np.asarray(guess, dtype=np.float64).copy()
     h = np.zeros((3, 3))
     for it in range(p.iterations):
         reach = p.reach[min(it // p.reach_iterations, len(p.reach) - 1)]
         c, s = np.cos(x[2]), np.sin(x[2])
         rot = np.array([[c, s], [-s, c]])  # row vectors: q @ rot is R q
-        moved = src @ rot + x[:2]
-        d, j = tree.query(moved, distance_upper_bound=reach)
-        m = np.isfinite(d) & ok
-        if int(m.sum()) < p.min_matches:
+        moved = src @ rot + x[:2]  # all points: the same product as ever, row for row
+        d, j = tree.query(moved[lines], distance_upper_bound=reach)
+        hit = np.isfinite(d)
+        m = lines[hit]
+        if m.size < p.min_matches:
             return None
         n = normals[m] @ rot
-        r = np.einsum("pi,pi->p", moved[m] - dst[j[m]], n)
+        r = np.einsum("pi,pi->p", moved[m] - dst[j[hit]], n)
         q = src[m]
         dq = np.column_stack([-s * q[:, 0] - c * q[:, 1], c * q[:, 0] - s * q[:, 1]])
         jac = np.column_stack([n, np.einsum("pi,pi->p", n, dq)])
