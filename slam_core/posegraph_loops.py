@@ -47,6 +47,7 @@ from __future__ import annotations
 import math
 from collections import OrderedDict
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -610,29 +611,40 @@ def optimise_keyframes(
     poses, points = scans.poses, scans.points
     x = np.asarray(poses, dtype=np.float64).copy()
     dist = travelled(x)  # path is measured on the filter's poses, fixed over rounds
-    calibration = None
-    measured: LidarScale | None = None
-    if odometry is not None and p.odo_calibrate:
-        if t_s is None:
-            raise GeometryError("odometry calibration needs the keyframes' stamps")
-        calibration = odometry_calibration(odometry, x, t_s, p.calibration_chord)
-        if p.lidar_scale:
-            measured = lidar_scale(odometry, t_s, calibration[1], points, p.lidar)
-            if measured.scale is not None:
-                calibration = (measured.scale, calibration[1])
-        odometry = calibrated_odometry(odometry, t_s, *calibration)
-    base = sequential_edges(scans.at(x), p, odometry)
     stats = LoopStats()
     loops: list[Loop] = []
     tested: set[tuple[int, int]] = set()
     queries = np.unique(np.searchsorted(dist, np.arange(0.0, dist[-1] + 1e-9, p.query_spacing)))
     queries = queries[queries < x.shape[0]]
-    edges = base
-    for _ in range(p.rounds):
-        submaps = Submaps(scans.at(x), dist, p)
-        anchors = np.array([q for lp in loops for q in (lp.i, lp.j)], dtype=np.int64)
+
+    def detect(at: np.ndarray, known: list[Loop]) -> list[Loop]:
+        """One round's new loops from the poses ``at``, beside the ``known`` ones."""
+        submaps = Submaps(scans.at(at), dist, p)
+        anchors = np.array([q for lp in known for q in (lp.i, lp.j)], dtype=np.int64)
         to_anchor = effective_travel(dist, anchors)
-        new = _detect(x, points, dist, to_anchor, queries, submaps, tested, stats, p)
+        return _detect(at, points, dist, to_anchor, queries, submaps, tested, stats, p)
+
+    calibration = None
+    measured: LidarScale | None = None
+    first: list[Loop] | None = None  # the first round's loops, when found early
+    if odometry is not None and p.odo_calibrate:
+        if t_s is None:
+            raise GeometryError("odometry calibration needs the keyframes' stamps")
+        calibration = odometry_calibration(odometry, x, t_s, p.calibration_chord)
+        if p.lidar_scale:
+            # the first round's matching sees only the filter's poses, not the odometry:
+            # it runs while the lidar measures the scale (both mostly outside the GIL)
+            with ThreadPoolExecutor(1) as pool:
+                job = pool.submit(lidar_scale, odometry, t_s, calibration[1], points, p.lidar)
+                first = detect(x, loops) if p.rounds > 0 else None
+                measured = job.result()
+            if measured.scale is not None:
+                calibration = (measured.scale, calibration[1])
+        odometry = calibrated_odometry(odometry, t_s, *calibration)
+    base = sequential_edges(scans.at(x), p, odometry)
+    edges = base
+    for r in range(p.rounds):
+        new = first if r == 0 and first is not None else detect(x, loops)
         if not new:
             stats.rounds.append(0)
             break
