@@ -378,6 +378,39 @@ def test_lidar_scale_recovers_the_wheels_scale_the_filter_followed() -> None:
     assert _rmse(with_lidar, truth) < 0.2 * _rmse(with_filter, truth)
 
 
+def test_shared_clouds_register_each_pair_as_clouds_of_its_own_do() -> None:
+    """A keyframe's cloud, tree and normals, shared by its pairs and kept from the
+    screening for the first full round, give every pair the bits that clouds built for it
+    alone give."""
+    walls = _lattice()
+    truth = _route([(25, 25), (115, 25), (115, 85)])
+    points = _noisy_scans(truth, walls, seed=6)
+    p = ls.LidarScaleParams()
+    dist = po.travelled(truth)
+    pairs = ls.chord_pairs(dist, p).tolist()
+    clouds = ls._Clouds(pm.PlacedScans(truth, points), dist, p)
+    compared = 0
+    for screen in (True, False):
+        for k, m in pairs:
+            z_odo = se2.between(truth[k], truth[m])
+            u = z_odo[:2] / np.hypot(z_odo[0], z_odo[1])
+            alone_scans = pm.PlacedScans(truth, points)
+            dst = ls.cloud_around(alone_scans, dist, k, p)
+            src = ls.cloud_around(alone_scans, dist, m, p)
+            alone = (
+                None if dst is None or src is None else ls.register(src, dst, z_odo, p, u, screen)
+            )
+            a, b = clouds.around(k), clouds.around(m)
+            shared = None if a is None or b is None else ls._icp(b, a, z_odo, p, u, screen)
+            assert (alone is None) == (shared is None), (k, m, screen)
+            if alone is not None and shared is not None:
+                assert alone[0].tobytes() == shared[0].tobytes()
+                assert alone[1].tobytes() == shared[1].tobytes()
+                compared += 1
+        clouds.keep(np.array(pairs[:3]).ravel())  # the rest are built again
+    assert compared >= 20
+
+
 def test_lidar_scale_declines_without_enough_pairs_that_see_along_the_path() -> None:
     street = np.array([[-500.0, -8.0, 500.0, -8.0], [-500.0, 8.0, 500.0, 8.0]])
     truth = _route([(-200, 0), (200, 0)])
