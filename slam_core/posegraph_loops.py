@@ -154,6 +154,10 @@ class BackendParams:
     pcm_travel: float = 300.0  # loops farther apart are not compared
     loop_sigma_xy: float = 0.2
     loop_sigma_yaw_deg: float = 0.5
+    # the loops' yaw std in the graph (verification and PCM keep ``loop_sigma_yaw_deg``):
+    # against a calibrated gyro's chain a loop's yaw, matched from a 2 m query cloud, is
+    # the weaker heading (``GOOD_GYRO``)
+    loop_solve_sigma_yaw_deg: float = 0.5
     # --- optimisation ------------------------------------------------------------------
     dcs_phi: float = 5.0
     dcs_anneal: tuple[float, ...] = (1e4, 1e3, 1e2)
@@ -209,7 +213,7 @@ class BackendParams:
 # good-gyro settings): the odometry, calibrated, is the chain, with tight steps (a few mm
 # and 0.01 deg per keyframe, against the filter's 2-3 cm and 0.3 deg), and the graph keeps
 # its own frame (its first node, where the odometry starts) rather than the filter's.
-# bench/RESULTS.md, session 5.
+# bench/RESULTS.md, session 5; the loops' looser yaw in the graph: session 8.
 GOOD_GYRO: dict[str, object] = {
     "odo_calibrate": True,
     "lidar_scale": True,
@@ -220,6 +224,7 @@ GOOD_GYRO: dict[str, object] = {
     "odo_sigma_yaw_deg": 0.01,
     "odo_yaw_frac": 0.001,
     "anchor": False,
+    "loop_solve_sigma_yaw_deg": 2.0,
 }
 
 
@@ -642,7 +647,7 @@ def optimise_keyframes(
         # a loop kept in an earlier round stays unless the new set contradicts it
         loops = [lp for lp, k in zip(candidates, keep, strict=True) if k]
         stats.rounds.append(int(keep[len(candidates) - len(new) :].sum()))
-        edges = _with_loops(base, loops)
+        edges = _with_loops(base, loops, p)
         x = _solve_annealed(x, edges, p)
     stats.accepted = len(loops)
     checked = None
@@ -653,7 +658,7 @@ def optimise_keyframes(
         def chain(odo: np.ndarray) -> pg.Edges:
             return sequential_edges(scans.at(x), chain_params, odo)
 
-        loop_edges = _with_loops(pg.Edges(), loops)
+        loop_edges = _with_loops(pg.Edges(), loops, p)
         checked = check_bias(
             raw_odometry, t_s, calibration[0], calibration[1], chain, loop_edges, x,
             gyro_noise, p.dcs_phi, p.bias,
@@ -662,7 +667,7 @@ def optimise_keyframes(
             calibration = (calibration[0], checked.bias)
             odometry = calibrated_odometry(raw_odometry, t_s, *calibration)
             base = sequential_edges(scans.at(x), p, odometry)
-            edges = _with_loops(base, loops)
+            edges = _with_loops(base, loops, p)
             x = _solve_annealed(x, edges, p)
     if calibration is not None and not loops:
         # no loop was solved: the calibrated chain alone
@@ -702,10 +707,14 @@ def anchored(corrected: np.ndarray, reference: np.ndarray, weights: np.ndarray) 
     return out
 
 
-def _with_loops(base: pg.Edges, loops: Sequence[Loop]) -> pg.Edges:
+def _with_loops(base: pg.Edges, loops: Sequence[Loop], p: BackendParams) -> pg.Edges:
+    """``base`` and the ``loops``, whose yaw variance is at least that of
+    ``loop_solve_sigma_yaw_deg`` in the graph."""
     edges = pg.Edges(base.i, base.j, base.z, base.info, base.kind)
     if loops:
-        info = np.linalg.inv(np.array([lp.cov for lp in loops]))
+        cov = np.array([lp.cov for lp in loops])
+        cov[:, 2, 2] = np.maximum(cov[:, 2, 2], math.radians(p.loop_solve_sigma_yaw_deg) ** 2)
+        info = np.linalg.inv(cov)
         edges.extend(
             np.array([lp.j for lp in loops]),
             np.array([lp.i for lp in loops]),
