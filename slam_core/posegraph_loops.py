@@ -647,7 +647,7 @@ def optimise_keyframes(
         # a loop kept in an earlier round stays unless the new set contradicts it
         loops = [lp for lp, k in zip(candidates, keep, strict=True) if k]
         stats.rounds.append(int(keep[len(candidates) - len(new) :].sum()))
-        edges = _with_loops(base, loops, p)
+        edges = with_loops(base, loops, p)
         x = _solve_annealed(x, edges, p)
     stats.accepted = len(loops)
     checked = None
@@ -658,7 +658,7 @@ def optimise_keyframes(
         def chain(odo: np.ndarray) -> pg.Edges:
             return sequential_edges(scans.at(x), chain_params, odo)
 
-        loop_edges = _with_loops(pg.Edges(), loops, p)
+        loop_edges = with_loops(pg.Edges(), loops, p)
         checked = check_bias(
             raw_odometry, t_s, calibration[0], calibration[1], chain, loop_edges, x,
             gyro_noise, p.dcs_phi, p.bias,
@@ -667,7 +667,7 @@ def optimise_keyframes(
             calibration = (calibration[0], checked.bias)
             odometry = calibrated_odometry(raw_odometry, t_s, *calibration)
             base = sequential_edges(scans.at(x), p, odometry)
-            edges = _with_loops(base, loops, p)
+            edges = with_loops(base, loops, p)
             x = _solve_annealed(x, edges, p)
     if calibration is not None and not loops:
         # no loop was solved: the calibrated chain alone
@@ -707,7 +707,7 @@ def anchored(corrected: np.ndarray, reference: np.ndarray, weights: np.ndarray) 
     return out
 
 
-def _with_loops(base: pg.Edges, loops: Sequence[Loop], p: BackendParams) -> pg.Edges:
+def with_loops(base: pg.Edges, loops: Sequence[Loop], p: BackendParams) -> pg.Edges:
     """``base`` and the ``loops``, whose yaw variance is at least that of
     ``loop_solve_sigma_yaw_deg`` in the graph."""
     edges = pg.Edges(base.i, base.j, base.z, base.info, base.kind)

@@ -471,3 +471,35 @@ def test_still_heading_noise_measures_the_gyro_random_walk_at_stops() -> None:
     assert got is not None and abs(got / noise - 1.0) < 0.3
     # too few still seconds: no measurement
     assert pb.still_heading_noise(t_ns[:5500], poses[:5500], 60) is None
+
+
+def test_good_gyro_graph_keeps_the_chain_heading_against_a_loop_cluster_yaw_error() -> None:
+    """A lap, a second lap with one cluster of loops to the first whose yaws are 0.4-0.6
+    deg off (a 2 m query cloud's yaw, as on the matrix's mixed world), then 400 m of new
+    road. The calibrated gyro's chain holds the heading better than such loops: with the
+    loops' yaw loose in the graph the road out stays on the truth; with 0.5 deg the
+    cluster turns it (0.17 m, 1.3 m at its end)."""
+    truth = _route([(0, 0), (200, 0), (200, 120), (0, 120), (0, 0), (200, 0), (200, 400)])
+    lap = 640
+    odometry = _gyro_odometry(truth, 0.0, 6e-5, 0.1, seed=4)  # calibrated: no bias left
+    scans = pm.KeyframeScans(odometry, [np.zeros((0, 2))] * truth.shape[0], np.zeros(2))
+    j = np.array([40, 44, 48])
+    cov = np.diag([0.2**2, 0.2**2, math.radians(0.5) ** 2])
+    loops = [
+        pl.Loop(int(a), int(a) + lap, se2.between(truth[a], truth[a + lap]) + [0, 0, e], cov)
+        for a, e in zip(j, np.radians([0.6, 0.5, 0.4]), strict=True)
+    ]
+
+    def solved(p: pl.BackendParams) -> np.ndarray:
+        edges = pl.with_loops(pl.sequential_edges(scans, p, odometry), loops, p)
+        x = odometry.copy()
+        for phi in (*p.dcs_anneal, p.dcs_phi):
+            x = pg.solve(x, edges, phi)
+        return x
+
+    p = dataclasses.replace(pl.BackendParams(), **pl.GOOD_GYRO)  # type: ignore[arg-type]
+    x = solved(p)
+    assert _rmse(x, truth) < 0.05
+    assert np.hypot(*(x[-1, :2] - truth[-1, :2])) < 0.2
+    stiff_loops = solved(dataclasses.replace(p, loop_solve_sigma_yaw_deg=0.5))
+    assert _rmse(stiff_loops, truth) > 0.1
