@@ -155,8 +155,8 @@ class BackendParams:
     loop_sigma_xy: float = 0.2
     loop_sigma_yaw_deg: float = 0.5
     # the loops' yaw std in the graph (verification and PCM keep ``loop_sigma_yaw_deg``):
-    # against a calibrated gyro's chain a loop's yaw, matched from a 2 m query cloud, is
-    # the weaker heading (``GOOD_GYRO``)
+    # against a calibrated gyro's chain a loop's yaw, matched from a 2 m query cloud (off
+    # by up to 1.3 deg on the matrix), is the weaker heading (``GOOD_GYRO``)
     loop_solve_sigma_yaw_deg: float = 0.5
     # --- optimisation ------------------------------------------------------------------
     dcs_phi: float = 5.0
@@ -224,7 +224,7 @@ GOOD_GYRO: dict[str, object] = {
     "odo_sigma_yaw_deg": 0.01,
     "odo_yaw_frac": 0.001,
     "anchor": False,
-    "loop_solve_sigma_yaw_deg": 2.0,
+    "loop_solve_sigma_yaw_deg": 1.0,
 }
 
 

@@ -477,8 +477,8 @@ def test_good_gyro_graph_keeps_the_chain_heading_against_a_loop_cluster_yaw_erro
     """A lap, a second lap with one cluster of loops to the first whose yaws are 0.4-0.6
     deg off (a 2 m query cloud's yaw, as on the matrix's mixed world), then 400 m of new
     road. The calibrated gyro's chain holds the heading better than such loops: with the
-    loops' yaw loose in the graph the road out stays on the truth; with 0.5 deg the
-    cluster turns it (0.17 m, 1.3 m at its end)."""
+    loops' yaw at 1 deg in the graph the road out stays near the truth (0.06 m, 0.4 m at
+    its end); with 0.5 deg the cluster turns it (0.17 m, 1.3 m at its end)."""
     truth = _route([(0, 0), (200, 0), (200, 120), (0, 120), (0, 0), (200, 0), (200, 400)])
     lap = 640
     odometry = _gyro_odometry(truth, 0.0, 6e-5, 0.1, seed=4)  # calibrated: no bias left
@@ -499,7 +499,7 @@ def test_good_gyro_graph_keeps_the_chain_heading_against_a_loop_cluster_yaw_erro
 
     p = dataclasses.replace(pl.BackendParams(), **pl.GOOD_GYRO)  # type: ignore[arg-type]
     x = solved(p)
-    assert _rmse(x, truth) < 0.05
-    assert np.hypot(*(x[-1, :2] - truth[-1, :2])) < 0.2
+    assert _rmse(x, truth) < 0.08
+    assert np.hypot(*(x[-1, :2] - truth[-1, :2])) < 0.6
     stiff_loops = solved(dataclasses.replace(p, loop_solve_sigma_yaw_deg=0.5))
     assert _rmse(stiff_loops, truth) > 0.1
