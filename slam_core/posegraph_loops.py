@@ -726,7 +726,7 @@ def optimise_keyframes(
             base.i[steps], base.j[steps], base.z[steps], base.info[steps], base.kind[steps]
         )
         base = _joined(kept, odometry_edges(odometry, p, np.diff(t_s)))
-        edges = _with_loops(base, loops)
+        edges = with_loops(base, loops, p)
         x = _solve_annealed(x, edges, p)
     checked = None
     if p.bias_check and calibration is not None and loops and gyro_noise is not None:
