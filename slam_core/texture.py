@@ -353,41 +353,47 @@ def _road_window(
     z_max]. Returns (i0, j0, sums (H, W, 3) RGB, counts (H, W)) as :class:`CellWindow`.
     """
     h, w = disp16.shape
-    fb16, d_lo, d_hi, z_lo, z_hi = limits[0], limits[1], limits[2], limits[3], limits[4]
+    fb16, z_lo, z_hi = limits[0], limits[3], limits[4]
+    d_lo, d_hi = int(limits[1]), int(limits[2])
     c, s = np.cos(pose[2]), np.sin(pose[2])
+    # Depth per disparity in the band: the same float64 quotient, once per value, not per pixel.
+    depth_of = np.empty(max(d_hi - d_lo + 1, 0))
+    for d in range(d_lo, d_hi + 1):
+        depth_of[d - d_lo] = fb16 / d
     pixel = np.empty(h * w, np.int32)  # the road pixels, in grid order
-    ci = np.empty(h * w, np.int64)
-    cj = np.empty(h * w, np.int64)
+    ci = np.empty(h * w, np.int32)
+    cj = np.empty(h * w, np.int32)
     n = 0
+    i0 = j0 = np.int32(2**31 - 1)
+    i1 = j1 = np.int32(-(2**31))
     for v in range(h):
         for u in range(w):
             d = disp16[v, u]
             if d < d_lo or d > d_hi:
                 continue
-            depth = fb16 / d  # float64 throughout, as the numpy reference computes
+            depth = depth_of[d - d_lo]  # float64 throughout, as the numpy reference computes
             z = origin[2] + depth * np.float64(rays[2, v, u])
             if z < z_lo or z > z_hi:
                 continue
             x = origin[0] + depth * np.float64(rays[0, v, u])
             y = origin[1] + depth * np.float64(rays[1, v, u])
-            pixel[n] = v * w + u
-            ci[n] = math.floor((pose[0] + c * x - s * y) / resolution)
-            cj[n] = math.floor((pose[1] + s * x + c * y) / resolution)
+            a = np.int32(math.floor((pose[0] + c * x - s * y) / resolution))
+            b = np.int32(math.floor((pose[1] + s * x + c * y) / resolution))
+            pixel[n], ci[n], cj[n] = v * w + u, a, b
+            i0, i1, j0, j1 = min(i0, a), max(i1, a), min(j0, b), max(j1, b)
             n += 1
     if n == 0:
         return 0, 0, np.zeros((0, 0, 3)), np.zeros((0, 0), np.int64)
-    i0, i1 = ci[:n].min(), ci[:n].max()
-    j0, j1 = cj[:n].min(), cj[:n].max()
     sums = np.zeros((i1 - i0 + 1, j1 - j0 + 1, 3))
     counts = np.zeros((i1 - i0 + 1, j1 - j0 + 1), np.int64)
+    colours = np.ascontiguousarray(bgr).reshape(-1, 3)
     for k in range(n):
-        a, b = ci[k] - i0, cj[k] - j0
-        v, u = divmod(pixel[k], w)
+        a, b, p = ci[k] - i0, cj[k] - j0, pixel[k]
         counts[a, b] += 1
-        sums[a, b, 0] += bgr[v, u, 2]  # BGR pixel to RGB sums
-        sums[a, b, 1] += bgr[v, u, 1]
-        sums[a, b, 2] += bgr[v, u, 0]
-    return i0, j0, sums, counts
+        sums[a, b, 0] += colours[p, 2]  # BGR pixel to RGB sums
+        sums[a, b, 1] += colours[p, 1]
+        sums[a, b, 2] += colours[p, 0]
+    return int(i0), int(j0), sums, counts
 
 
 @dataclass(frozen=True)

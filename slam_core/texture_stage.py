@@ -20,9 +20,9 @@ import numpy as np
 
 from slam_core.calibration import Calibration
 from slam_core.errors import DatasetError, SlamError
+from slam_core.io.png import read_gray8
 from slam_core.io.truth_texture import TRUTH_TEXTURE_META, read_truth_texture
 from slam_core.texture import (
-    CellWindow,
     RoadView,
     StereoRig,
     TextureMap,
@@ -45,9 +45,7 @@ def stereo_rig(calibration: Calibration) -> StereoRig | None:
 
 def read_raw(path: Path) -> np.ndarray:
     """A one-channel 8-bit Bayer image, or a DatasetError naming the file."""
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise DatasetError("not a readable PNG image", file=path)
+    raw = read_gray8(path)
     if raw.ndim != 2 or raw.dtype != np.uint8:
         raise DatasetError(
             f"expected a one-channel 8-bit Bayer image, got shape {raw.shape} {raw.dtype}",
@@ -140,15 +138,15 @@ class TextureBuilder:
         Three steps overlap, each on its own thread, as OpenCV and the compiled kernel
         release the GIL: the next pair is read and made ready (PNG decoding, demosaicing,
         rectification: most of what the stage adds to its matcher) while this one is
-        matched, and the one before is placed into texture cells. Windows are added to the
-        texture in pair order."""
+        matched, and the one before is placed into texture cells and added to the texture (in
+        pair order: the placer is one thread)."""
         end = self.total if max_pairs is None else min(self.total, self.done + max_pairs)
         start = self.done
         view = self.view()
         todo = self.pairs[start:end]
         with ThreadPoolExecutor(1) as reader, ThreadPoolExecutor(1) as placer:
             ahead = reader.submit(_prepare_pair, view, self.rig, todo[0]) if todo else None
-            placing: Future[CellWindow] | None = None
+            placing: Future[int] | None = None
             for k, (t_ns, _, _) in enumerate(todo):
                 began = time.perf_counter()
                 assert ahead is not None
@@ -160,7 +158,7 @@ class TextureBuilder:
                     self.skipped.append(str(pair))
                 elif not view.empty:
                     disp16 = view.matcher().compute(pair[1], pair[2])
-                    placing = placer.submit(self._window, view, pair[0], disp16, t_ns)
+                    placing = placer.submit(self._place, view, pair[0], disp16, t_ns)
                 if k > 0:
                     self._finish_pair(previous, progress)
                 self.seconds += time.perf_counter() - began
@@ -170,18 +168,21 @@ class TextureBuilder:
             self.seconds += time.perf_counter() - began
         return end - start
 
-    def _window(self, view: RoadView, bgr: np.ndarray, disp16: np.ndarray, t_ns: int) -> CellWindow:
+    def _place(self, view: RoadView, bgr: np.ndarray, disp16: np.ndarray, t_ns: int) -> int:
+        """Add a matched pair's road cells to the texture; returns its road points."""
         pose = self.trajectory.interpolate(np.array([t_ns], dtype=np.int64))[0]
-        return view.cell_window(disp16, bgr, pose)
+        window = view.cell_window(disp16, bgr, pose)
+        if not window.counts.size:
+            return 0
+        self.texture.add_window(window)
+        return window.points
 
     def _finish_pair(
-        self, placing: Future[CellWindow] | None, progress: Callable[[int], None] | None
+        self, placing: Future[int] | None, progress: Callable[[int], None] | None
     ) -> None:
-        """Add a pair's window (None: the pair was skipped or sees no road) and count it."""
-        window = placing.result() if placing is not None else None
-        if window is not None and window.counts.size:
-            self.texture.add_window(window)
-            self.points += window.points
+        """Count a pair once it is placed (None: it was skipped or sees no road)."""
+        if placing is not None:
+            self.points += placing.result()
         self.done += 1
         self.processed += 1
         if progress is not None:
