@@ -9,6 +9,8 @@ with the default parameters), and prints seconds per pair, the colour error and 
 against the generator's truth, and the matcher alone on the same pairs: the same SGBM call
 on the same rectified rows, timed right after the stage's pairs (``--block`` at a time, as
 a worker's part runs them: 1 gives the stage no read-ahead) so both see the same load.
+Beside the wall-clock times, the process's CPU seconds per pair of each (all threads): the
+work the stage adds, which a loaded machine blurs less than it blurs the wall clock.
 """
 
 from __future__ import annotations
@@ -41,9 +43,9 @@ VARIANTS: dict[str, dict[str, Any]] = {
 }
 
 
-def matcher_alone(builder: TextureBuilder, view: RoadView, index: int) -> float:
-    """Seconds of the stage's SGBM call alone on pair ``index`` (read, decoded, rectified
-    and scaled outside the timer)."""
+def matcher_alone(builder: TextureBuilder, view: RoadView, index: int) -> tuple[float, float]:
+    """Seconds and process CPU seconds of the stage's SGBM call alone on pair ``index``
+    (read, decoded, rectified and scaled outside the timers)."""
     _, left_path, right_path = builder.pairs[index]
     grays = [cv2.cvtColor(read_raw(p), cv2.COLOR_BAYER_BG2GRAY) for p in (left_path, right_path)]
     if view.rectified:
@@ -54,9 +56,9 @@ def matcher_alone(builder: TextureBuilder, view: RoadView, index: int) -> float:
         size = (view.rays.shape[2], view.rays.shape[1])
         grays = [cv2.resize(g, size, interpolation=cv2.INTER_AREA) for g in grays]
     matcher = view.matcher()
-    began = time.perf_counter()
+    began, cpu = time.perf_counter(), time.process_time()
     matcher.compute(grays[0], grays[1])
-    return time.perf_counter() - began
+    return time.perf_counter() - began, time.process_time() - cpu
 
 
 def run_variant(
@@ -72,12 +74,17 @@ def run_variant(
     builder.run(1)  # warm-up: the kernel's first call loads it
     builder = TextureBuilder(pairs, rig, trajectory, params)
     builder.rectify = view.rectified
-    matcher_s = 0.0
+    matcher_s = stage_cpu = matcher_cpu = 0.0
     # The stage runs ``block`` pairs at a time as a worker's part does (the next pair is
     # read while one is matched), then the matcher alone on the same pairs.
     for first in range(0, builder.total, block):
+        cpu = time.process_time()
         builder.run(block)
-        matcher_s += sum(matcher_alone(builder, view, i) for i in range(first, builder.done))
+        stage_cpu += time.process_time() - cpu
+        for i in range(first, builder.done):
+            wall, cpu = matcher_alone(builder, view, i)
+            matcher_s += wall
+            matcher_cpu += cpu
     metrics = texture_metrics(builder.texture, dataset.root, trajectory.xy) or {}
     n = builder.processed
     return {
@@ -87,6 +94,8 @@ def run_variant(
         "stage_s_per_pair": builder.seconds / n,
         "matcher_s_per_pair": matcher_s / n,
         "ratio": builder.seconds / matcher_s,
+        "stage_cpu_s_per_pair": stage_cpu / n,
+        "matcher_cpu_s_per_pair": matcher_cpu / n,
         "colour_mae": metrics.get("colour_mae"),
         "coverage": metrics.get("coverage"),
     }
@@ -125,14 +134,19 @@ def main() -> None:
         f"drive {drive}, every {args.stride}. pair, {args.block} pairs per stage call, "
         f"threads {cv2.getNumThreads()}"
     )
-    header = "variant        rows     disp    stage s/pair  matcher s/pair  ratio  colour  cover"
+    header = (
+        "variant        rows     disp    stage s/pair  matcher s/pair  ratio  colour  cover"
+        "  stage cpu  matcher cpu  cpu ratio"
+    )
     print(header)
     for name in args.variants:
         r = run_variant(drive, trajectory, VARIANTS[name], args.stride, args.block)
         print(
             f"{name:14s} {r['rows']:8s} {r['disparities']:7s} {r['stage_s_per_pair']:12.4f}  "
             f"{r['matcher_s_per_pair']:14.4f}  {r['ratio']:5.2f}  {r['colour_mae']:6.2f}  "
-            f"{r['coverage']:5.3f}",
+            f"{r['coverage']:5.3f}  {r['stage_cpu_s_per_pair']:9.4f}  "
+            f"{r['matcher_cpu_s_per_pair']:11.4f}  "
+            f"{r['stage_cpu_s_per_pair'] / r['matcher_cpu_s_per_pair']:9.2f}",
             flush=True,
         )
     print(f"load: {' '.join(f'{x:.2f}' for x in np.loadtxt('/proc/loadavg', usecols=(0, 1, 2)))}")
