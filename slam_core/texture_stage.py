@@ -10,9 +10,8 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -53,23 +52,6 @@ def read_raw(path: Path) -> np.ndarray:
             file=path,
         )
     return raw
-
-
-@contextmanager
-def _opencv_threads(n: int) -> Iterator[None]:
-    """OpenCV's thread count set to ``n`` (process-wide) for the block, then restored.
-
-    The texture stage's steps are its threads. On two cores SGBM alone on two threads took
-    0.77x its one-thread time but 1.1x its CPU, and beside the stage's other steps the
-    second thread cost more than it gained (bench/RESULTS.md, session 8). The disparities
-    do not depend on the count (identical on all 300 pairs of the demo drive).
-    """
-    before = cv2.getNumThreads()
-    cv2.setNumThreads(n)
-    try:
-        yield
-    finally:
-        cv2.setNumThreads(before)
 
 
 # A pair ready for its matcher: left BGR grid and both grey grids (RoadView.prepare).
@@ -157,18 +139,12 @@ class TextureBuilder:
         release the GIL: the next pair is read and made ready (PNG decoding, demosaicing,
         rectification: most of what the stage adds to its matcher) while this one is
         matched, and the one before is placed into texture cells and added to the texture (in
-        pair order: the placer is one thread). OpenCV runs single-threaded meanwhile
-        (:func:`_opencv_threads`): its 3-way matcher gains little from a second thread, which
-        the other two steps need."""
+        pair order: the placer is one thread)."""
         end = self.total if max_pairs is None else min(self.total, self.done + max_pairs)
         start = self.done
         view = self.view()
         todo = self.pairs[start:end]
-        with (
-            _opencv_threads(1),
-            ThreadPoolExecutor(1) as reader,
-            ThreadPoolExecutor(1) as placer,
-        ):
+        with ThreadPoolExecutor(1) as reader, ThreadPoolExecutor(1) as placer:
             ahead = reader.submit(_prepare_pair, view, self.rig, todo[0]) if todo else None
             placing: Future[int] | None = None
             for k, (t_ns, _, _) in enumerate(todo):
