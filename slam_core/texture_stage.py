@@ -54,19 +54,12 @@ def read_raw(path: Path) -> np.ndarray:
     return raw
 
 
-# A pair ready for its matcher: left BGR grid and both grey grids (RoadView.prepare).
-Prepared = tuple[np.ndarray, np.ndarray, np.ndarray]
-
-
-def _prepare_pair(
-    view: RoadView, rig: StereoRig, pair: tuple[int, Path, Path]
-) -> Prepared | DatasetError:
-    """A pair read and made ready for the matcher, or the error naming the bad image."""
+def _read_pair(pair: tuple[int, Path, Path]) -> tuple[np.ndarray, np.ndarray] | DatasetError:
+    """A pair's raw Bayer images, or the error naming the bad one."""
     try:
-        left, right = read_raw(pair[1]), read_raw(pair[2])
+        return read_raw(pair[1]), read_raw(pair[2])
     except DatasetError as exc:
         return exc
-    return view.prepare(left, right, rig)
 
 
 class TextureBuilder:
@@ -135,30 +128,34 @@ class TextureBuilder:
     ) -> int:
         """Process the next ``max_pairs`` pairs (None: all left); returns how many.
 
-        Three steps overlap, each on its own thread, as OpenCV and the compiled kernel
-        release the GIL: the next pair is read and made ready (PNG decoding, demosaicing,
-        rectification: most of what the stage adds to its matcher) while this one is
-        matched, and the one before is placed into texture cells and added to the texture (in
-        pair order: the placer is one thread)."""
+        Three steps overlap, each on its own thread, as libdeflate, OpenCV and the compiled
+        kernels release the GIL: the next pair is read (its PNGs decoded: the largest part
+        of what the stage adds to its matcher) while this one is made ready (demosaiced,
+        rectified) and matched, and the one before is placed into texture cells and added to
+        the texture (in pair order: the placer is one thread). The OpenCV steps stay on
+        this thread: OpenCV's pool serves one caller at a time, and an SGBM call that found
+        it taken by the reader's remap ran its parallel part on one thread (bench/RESULTS.md,
+        session 8)."""
         end = self.total if max_pairs is None else min(self.total, self.done + max_pairs)
         start = self.done
         view = self.view()
         todo = self.pairs[start:end]
         with ThreadPoolExecutor(1) as reader, ThreadPoolExecutor(1) as placer:
-            ahead = reader.submit(_prepare_pair, view, self.rig, todo[0]) if todo else None
+            ahead = reader.submit(_read_pair, todo[0]) if todo else None
             placing: Future[int] | None = None
             for k, (t_ns, _, _) in enumerate(todo):
                 began = time.perf_counter()
                 assert ahead is not None
                 pair = ahead.result()
                 if k + 1 < len(todo):
-                    ahead = reader.submit(_prepare_pair, view, self.rig, todo[k + 1])
+                    ahead = reader.submit(_read_pair, todo[k + 1])
                 previous, placing = placing, None
                 if isinstance(pair, DatasetError):  # one bad image must not sink the run
                     self.skipped.append(str(pair))
                 elif not view.empty:
-                    disp16 = view.matcher().compute(pair[1], pair[2])
-                    placing = placer.submit(self._place, view, pair[0], disp16, t_ns)
+                    bgr, gray_left, gray_right = view.prepare(pair[0], pair[1], self.rig)
+                    disp16 = view.matcher().compute(gray_left, gray_right)
+                    placing = placer.submit(self._place, view, bgr, disp16, t_ns)
                 if k > 0:
                     self._finish_pair(previous, progress)
                 self.seconds += time.perf_counter() - began
