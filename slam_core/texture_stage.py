@@ -133,9 +133,9 @@ class TextureBuilder:
         of what the stage adds to its matcher) while this one is made ready (demosaiced,
         rectified) and matched, and the one before is placed into texture cells and added to
         the texture (in pair order: the placer is one thread). The OpenCV steps stay on
-        this thread: OpenCV's pool serves one caller at a time, and an SGBM call that found
-        it taken by the reader's remap ran its parallel part on one thread (bench/RESULTS.md,
-        session 8)."""
+        this thread: OpenCV runs one parallel loop at a time in a process (a second one runs
+        alone on its caller's thread), so an SGBM call that met the reader's remap matched
+        on one thread (bench/RESULTS.md, session 8)."""
         end = self.total if max_pairs is None else min(self.total, self.done + max_pairs)
         start = self.done
         view = self.view()
