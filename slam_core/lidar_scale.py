@@ -121,7 +121,7 @@ class _Cloud:
         """(P, 2) ``line_normals`` of the points and (L,) the indices of those on a line
         (the only ones a registration matches)."""
         if self._normals is None:
-            normals, ok = line_normals(self.points, cKDTree(self.points), self._p)
+            normals, ok = line_normals(self.points, self.tree, self._p)
             self._normals = normals, np.flatnonzero(ok)
         return self._normals
 

@@ -71,6 +71,21 @@ class Edges:
         """Append one edge."""
         self.extend(np.array([i]), np.array([j]), np.asarray(z)[None], info, kind)
 
+    def subset(self, keep: np.ndarray) -> Edges:
+        """The edges where the (E,) mask ``keep`` is True, in order."""
+        return Edges(self.i[keep], self.j[keep], self.z[keep], self.info[keep], self.kind[keep])
+
+    def joined(self, other: Edges) -> Edges:
+        """These edges, then ``other``'s (of any kinds)."""
+        cat = np.concatenate
+        return Edges(
+            cat([self.i, other.i]),
+            cat([self.j, other.j]),
+            cat([self.z, other.z]),
+            cat([self.info, other.info]),
+            cat([self.kind, other.kind]),
+        )
+
 
 def information(sigma_xy: float, sigma_yaw: float) -> np.ndarray:
     """(3, 3) diagonal information of independent x, y (m) and yaw (rad) errors."""

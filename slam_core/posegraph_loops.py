@@ -363,7 +363,7 @@ def sequential_edges(
     if p.seq_edges or odometry is None:
         edges.extend(np.arange(n - 1), np.arange(1, n), z, info, pg.SEQUENTIAL)
     if odometry is not None:
-        edges = _joined(edges, odometry_edges(odometry, p))
+        edges = edges.joined(odometry_edges(odometry, p))
     return edges
 
 
@@ -391,17 +391,6 @@ def odometry_edges(
         np.arange(n - 1), np.arange(1, n), zo, pg.informations(sxy**2, syaw**2), pg.ODOMETRY
     )
     return edges
-
-
-def _joined(a: pg.Edges, b: pg.Edges) -> pg.Edges:
-    cat = np.concatenate
-    return pg.Edges(
-        cat([a.i, b.i]),
-        cat([a.j, b.j]),
-        cat([a.z, b.z]),
-        cat([a.info, b.info]),
-        cat([a.kind, b.kind]),
-    )
 
 
 def _refine_steps(
@@ -721,11 +710,8 @@ def optimise_keyframes(
         # better loops on ACES: bench/RESULTS.md, session 8)
         calibration = odometry_calibration(raw_odometry, x, t_s, p.calibration_chord)
         odometry = calibrated_odometry(raw_odometry, t_s, *calibration)
-        steps = base.kind != pg.ODOMETRY
-        kept = pg.Edges(
-            base.i[steps], base.j[steps], base.z[steps], base.info[steps], base.kind[steps]
-        )
-        base = _joined(kept, odometry_edges(odometry, p, np.diff(t_s)))
+        steps = base.subset(base.kind != pg.ODOMETRY)
+        base = steps.joined(odometry_edges(odometry, p, np.diff(t_s)))
         edges = with_loops(base, loops, p)
         x = _solve_annealed(x, edges, p)
     checked = None
