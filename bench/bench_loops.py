@@ -100,16 +100,18 @@ def with_overrides(bp: BackendParams, items: list[str]) -> BackendParams:
     return bp
 
 
-def loop_errors(c: Any, t_ns: np.ndarray, truth: Trajectory) -> np.ndarray:
-    """(L,) position error (m) of each kept loop against the truth's relative pose."""
+def loop_errors(c: Any, t_ns: np.ndarray, truth: Trajectory) -> tuple[np.ndarray, np.ndarray]:
+    """(L,) position error (m) and (L,) absolute yaw error (deg) of each kept loop against
+    the truth's relative pose."""
     if not c.graph.loops:
-        return np.zeros(0)
+        return np.zeros(0), np.zeros(0)
     gt = truth.interpolate(t_ns[c.key])
     j = np.array([lp.j for lp in c.graph.loops])
     i = np.array([lp.i for lp in c.graph.loops])
     z = np.array([lp.z for lp in c.graph.loops])
     true = se2.between(gt[j], gt[i])
-    return np.hypot(*(z[:, :2] - true[:, :2]).T)
+    yaw = np.degrees(np.abs(se2.wrap(z[:, 2] - true[:, 2])))
+    return np.hypot(*(z[:, :2] - true[:, :2]).T), yaw
 
 
 def ate(poses: np.ndarray, t_ns: np.ndarray, truth: Trajectory) -> tuple[float, float]:
@@ -129,7 +131,7 @@ def cmd_backend(args: argparse.Namespace, cells: list[tuple[str, float, int]]) -
         run = params.model_copy(update={"loop_closure": True})
         bp = with_overrides(backend_params(run), args.bp)
         c = correct(saved, run, bp)
-        errs = loop_errors(c, traj.t_ns, truth)
+        errs, yaw_errs = loop_errors(c, traj.t_ns, truth)
         s = c.graph.stats
         row = {
             "world": world,
@@ -148,6 +150,8 @@ def cmd_backend(args: argparse.Namespace, cells: list[tuple[str, float, int]]) -
             "loop_err_max": float(errs.max()) if errs.size else None,
             "loop_err_p90": float(np.percentile(errs, 90)) if errs.size else None,
             "false_0_5m": int((errs > 0.5).sum()),
+            "loop_yaw_err_deg_max": float(yaw_errs.max()) if yaw_errs.size else None,
+            "loop_yaw_err_deg_p90": float(np.percentile(yaw_errs, 90)) if yaw_errs.size else None,
             "seconds": c.seconds,
             "seconds_graph": c.seconds_graph,
             "drive": drive_truth(drive),
@@ -170,6 +174,9 @@ def cmd_backend(args: argparse.Namespace, cells: list[tuple[str, float, int]]) -
 def line(r: dict[str, Any]) -> str:
     s = r["stats"]
     err = "-" if r["loop_err_max"] is None else f"{r['loop_err_max']:.2f}"
+    yaw = "-"
+    if r["loop_yaw_err_deg_max"] is not None:
+        yaw = f"{r['loop_yaw_err_deg_p90']:.2f}/{r['loop_yaw_err_deg_max']:.2f} deg"
     cal = ""
     if r["calibration"]:
         c, d = r["calibration"], r["drive"]
@@ -190,7 +197,7 @@ def line(r: dict[str, Any]) -> str:
         f"{r['loops'][1]:5.2f}  ratio {r['loops'][0] / r['dr'][0]:.3f}  kept {s['accepted']:>3} "
         f"of {s['matched']:>4} (weak {s['rejected_weak']}, amb {s['rejected_ambiguous']}, "
         f"mah {s['rejected_mahalanobis']}, inc {s['rejected_inconsistent']})  "
-        f"err max {err} >0.5m {r['false_0_5m']}  {r['seconds']:.1f} s{cal}"
+        f"err max {err} >0.5m {r['false_0_5m']} yaw p90/max {yaw}  {r['seconds']:.1f} s{cal}"
     )
 
 
