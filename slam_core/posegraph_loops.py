@@ -172,28 +172,19 @@ class BackendParams:
     # against a calibrated gyro's chain a loop's yaw, matched from a 2 m query cloud (off
     # by up to 1.3 deg on the matrix), is the weaker heading (``GOOD_GYRO``)
     loop_solve_sigma_yaw_deg: float = 0.5
-    # the kept loops re-matched once their rounds are done, on the loop-closed poses: a
-    # query cloud of the keyframes within ``loop_refine_half`` m of path (0: off) on a
-    # submap of those within ``loop_refine_submap`` m around ``j``, the fine search only,
-    # so a loop's heading is fixed by a longer baseline than detection's 2 m
+    # a loop between passes in opposite directions matches the other faces of what it
+    # sees (a pole's, a tree's: a beam hits the face towards the sensor), which shifts it
+    # along the road (0.13-0.19 m on the matrix's mixed and suburb 100 Hz s3): its
+    # along-track variance in the graph grows by this std squared (m; 0: off)
+    loop_opposite_sigma_along: float = 0.0
+    # the kept loops re-matched once their rounds are done, on the loop-closed poses, with
+    # a query cloud of the keyframes within ``loop_refine_half`` m of path (0: off) on a
+    # fine submap of those within ``loop_refine_submap`` m of ``j``: a longer baseline
+    # for a loop's heading than detection's 2 m (off: it takes city 100 Hz s1 over the
+    # line, bench/RESULTS.md, session 9)
     loop_refine_half: float = 0.0
     loop_refine_submap: float = 20.0
     loop_refine_points: int = 2000
-    loop_refine_resolution: float = 0.2  # the refinement's grid (m), field (m) and search
-    loop_refine_sigma: float = 0.4
-    loop_refine_xy: float = 0.8
-    loop_refine_yaw_deg: float = 1.5
-    loop_refine_yaw_step_deg: float = 0.25
-    # ... and its covariance the refined match's score volume at this temperature (score
-    # units, points) plus the ``loop_sigma_*`` floor, instead of the floor alone (0: off)
-    loop_refine_temperature: float = 0.0
-    # ... and plus the square of the refined match's difference from detection's (two
-    # measurements of one relative pose: where they disagree, it is poorly fixed)
-    loop_refine_spread: bool = False
-    # a loop between passes in opposite directions matches the other faces of the objects
-    # across the road (poles, trees: hits on the faces towards the sensor), which shifts
-    # it along the road: its along-track std in the graph grows by this (m; 0: off)
-    loop_opposite_sigma_along: float = 0.0
     # --- optimisation ------------------------------------------------------------------
     dcs_phi: float = 5.0
     dcs_anneal: tuple[float, ...] = (1e4, 1e3, 1e2)
@@ -224,9 +215,6 @@ class BackendParams:
             "loop_sigma_xy",
             "loop_refine_half",
             "loop_refine_submap",
-            "loop_refine_resolution",
-            "loop_refine_sigma",
-            "loop_refine_xy",
             "group_travel",
             "pcm_travel",
         )
@@ -809,6 +797,9 @@ def with_loops(base: pg.Edges, loops: Sequence[Loop], p: BackendParams) -> pg.Ed
     if loops:
         cov = np.array([lp.cov for lp in loops])
         cov[:, 2, 2] = np.maximum(cov[:, 2, 2], math.radians(p.loop_solve_sigma_yaw_deg) ** 2)
+        # along-track is the x axis of j's frame
+        opposite = np.array([math.cos(lp.z[2]) < 0 for lp in loops])
+        cov[opposite, 0, 0] += p.loop_opposite_sigma_along**2
         info = np.linalg.inv(cov)
         edges.extend(
             np.array([lp.j for lp in loops]),
@@ -823,64 +814,39 @@ def with_loops(base: pg.Edges, loops: Sequence[Loop], p: BackendParams) -> pg.Ed
 def refined_loops(
     scans: KeyframeScans, loops: Sequence[Loop], dist: np.ndarray, params: BackendParams
 ) -> list[Loop]:
-    """The ``loops`` re-matched on ``scans`` at the loop-closed poses: keyframe ``i``'s
-    cloud of ``loop_refine_half`` m of path on a fine submap of the keyframes within
-    ``loop_refine_submap`` m of ``j`` (none within twice the cloud's reach of ``i``), from the
-    loop's own match. A loop whose refined score falls below ``min_score`` keeps its
-    match."""
+    """The ``loops`` re-matched on ``scans`` at the loop-closed poses by the fine search
+    from their own match: keyframe ``i``'s cloud of ``loop_refine_half`` m of path on a
+    submap of the keyframes within ``loop_refine_submap`` m of ``j`` (none within twice
+    the cloud's reach of ``i``). A loop whose refined score is below ``min_score`` keeps
+    its match."""
     p = params
     x = scans.poses
-    res = p.loop_refine_resolution
     search = Search(
-        res, p.loop_refine_sigma, p.loop_refine_xy, p.loop_refine_yaw_deg,
-        p.loop_refine_yaw_step_deg,
-    )  # fmt: skip
-    pad = int(math.ceil(p.loop_refine_xy / res)) + 3
+        p.fine_resolution, p.fine_sigma, p.fine_search, p.fine_search_yaw_deg, p.fine_yaw_step_deg
+    )
+    pad = int(math.ceil(p.fine_search / p.fine_resolution)) + 3
     placed = PlacedScans(x, scans.points)
     out: list[Loop] = []
     for lp in loops:
         near_j = np.abs(dist - dist[lp.j]) <= p.loop_refine_submap
         # nor the scans next to the cloud's (they would hold the chain's relative pose)
         near_i = np.abs(dist - dist[lp.i]) <= 2.0 * p.loop_refine_half
-        nodes = np.nonzero(near_j & ~near_i)[0]
-        nodes = [q for q in nodes.tolist() if scans.points[q].shape[0] >= p.min_points]
-        cloud = path_cloud(placed, dist, lp.i, p.loop_refine_half, res, p.loop_refine_points)
+        near = np.nonzero(near_j & ~near_i)[0].tolist()
+        nodes = [q for q in near if scans.points[q].shape[0] >= p.min_points]
+        cloud = path_cloud(
+            placed, dist, lp.i, p.loop_refine_half, p.fine_resolution, p.loop_refine_points
+        )
         if not nodes or cloud.shape[0] < p.min_points:
             out.append(lp)
             continue
-        grid = build_grid(scans, res, nodes, p.map_model)
-        guess = se2.compose(x[lp.j], lp.z)
-        field = field_of(grid, p.loop_refine_sigma, pad)
-        pose, score, vol, yaw = correlate(field, search, guess, cloud)
+        grid = build_grid(scans, p.fine_resolution, nodes, p.map_model)
+        field = field_of(grid, p.fine_sigma, pad)
+        pose, score, _, _ = correlate(field, search, se2.compose(x[lp.j], lp.z), cloud)
         if score / cloud.shape[0] < p.min_score:
             out.append(lp)
             continue
-        z = se2.between(x[lp.j], pose)
-        cov = _refined_cov(lp, x, vol, yaw, p)
-        if p.loop_opposite_sigma_along > 0 and math.cos(z[2]) < 0:
-            cov = cov + np.diag([p.loop_opposite_sigma_along**2, 0.0, 0.0])
-        if p.loop_refine_spread:
-            d = z - lp.z
-            d[2] = float(se2.wrap(d[2]))
-            cov = cov + np.outer(d, d)
-        out.append(Loop(lp.j, lp.i, z, cov))
+        out.append(Loop(lp.j, lp.i, se2.between(x[lp.j], pose), lp.cov))
     return out
-
-
-def _refined_cov(
-    lp: Loop, x: np.ndarray, volume: np.ndarray, yaw: np.ndarray, p: BackendParams
-) -> np.ndarray:
-    """(3, 3) covariance in ``j``'s frame of a refined loop: its own without
-    ``loop_refine_temperature``, else the score ``volume``'s (world frame, rotated into
-    ``j``'s) plus the loop's own as a floor."""
-    if p.loop_refine_temperature <= 0:
-        return lp.cov
-    cov_world = match_covariance(
-        volume, yaw, p.loop_refine_resolution, p.loop_refine_temperature
-    )
-    c, s = math.cos(x[lp.j, 2]), math.sin(x[lp.j, 2])
-    rot = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
-    return rot @ cov_world @ rot.T + lp.cov
 
 
 def _detect(
