@@ -249,7 +249,8 @@ class BackendParams:
 # good-gyro settings): the odometry, calibrated, is the chain, with tight steps (a few mm
 # and 0.01 deg per keyframe, against the filter's 2-3 cm and 0.3 deg), and the graph keeps
 # its own frame (its first node, where the odometry starts) rather than the filter's.
-# bench/RESULTS.md, session 5; the loops' looser yaw in the graph: session 8.
+# bench/RESULTS.md, session 5; the loops' looser yaw in the graph: session 8; the
+# opposite-pass loops' looser along-track: session 9.
 GOOD_GYRO: dict[str, object] = {
     "odo_calibrate": True,
     "lidar_scale": True,
@@ -261,6 +262,7 @@ GOOD_GYRO: dict[str, object] = {
     "odo_yaw_frac": 0.001,
     "anchor": False,
     "loop_solve_sigma_yaw_deg": 1.0,
+    "loop_opposite_sigma_along": 1.0,
 }
 
 
