@@ -794,7 +794,8 @@ def anchored(corrected: np.ndarray, reference: np.ndarray, weights: np.ndarray) 
 
 def with_loops(base: pg.Edges, loops: Sequence[Loop], p: BackendParams) -> pg.Edges:
     """``base`` and the ``loops``, whose yaw variance is at least that of
-    ``loop_solve_sigma_yaw_deg`` in the graph."""
+    ``loop_solve_sigma_yaw_deg`` in the graph, and, for loops between passes in opposite
+    directions, whose along-track variance grows by ``loop_opposite_sigma_along`` squared."""
     edges = pg.Edges(base.i, base.j, base.z, base.info, base.kind)
     if loops:
         cov = np.array([lp.cov for lp in loops])
