@@ -187,6 +187,50 @@ def _band_depths(
 
 
 @dataclass(frozen=True)
+class SourceRows:
+    """The raw rows a matching grid reads: each image is demosaiced from row ``left`` /
+    ``right`` down, and ``maps`` (float32, the grid's rows of the rig's rectification
+    maps, rows counted from those first rows) rectify what was demosaiced.
+
+    OpenCV's Bayer demosaic reads a 3x3 neighbourhood, so an image cut at an even row
+    gives the whole image's pixels from its second row on: the cut is one row above the
+    first row a bilinear remap reads (or the grid's first row, unrectified), rounded down
+    to even to keep the Bayer pattern. ``shape`` is the raw images' (H, W): an image of
+    another size is read whole.
+    """
+
+    left: int
+    right: int
+    shape: tuple[int, int]
+    maps: tuple[np.ndarray, ...]
+
+    @staticmethod
+    def build(rig: StereoRig, row0: int, row1: int, rectified: bool) -> SourceRows:
+        if not rectified or row1 <= row0:
+            first = [row0, row0]
+        else:
+            first = [int(np.floor(rig.maps[k][row0:row1].min())) for k in (1, 3)]
+        left, right = (max(0, (f - 1) // 2 * 2) for f in first)
+        return SourceRows._cut(rig, row0, row1, rectified, left, right)
+
+    @staticmethod
+    def whole(rig: StereoRig, row0: int, row1: int, rectified: bool) -> SourceRows:
+        """Whole images: the rig's maps as they are."""
+        return SourceRows._cut(rig, row0, row1, rectified, 0, 0)
+
+    @staticmethod
+    def _cut(
+        rig: StereoRig, row0: int, row1: int, rectified: bool, left: int, right: int
+    ) -> SourceRows:
+        maps: tuple[np.ndarray, ...] = ()
+        if rectified:
+            m = [x[row0:row1] for x in rig.maps]
+            # y - cut is exact in float32 (y >= cut >= 0), so the remap reads the same pixels.
+            maps = (m[0], m[1] - np.float32(left), m[2], m[3] - np.float32(right))
+        return SourceRows(left, right, (rig.left.height, rig.left.width), maps)
+
+
+@dataclass(frozen=True)
 class RoadView:
     """What of the rectified left image can see the road: rows, disparities, pixel rays.
 
@@ -194,6 +238,7 @@ class RoadView:
     rectified image, reduced by ``scale`` (1 full, 2 half resolution). ``rays`` (3, h, w)
     float32 is each grid pixel's vehicle-frame offset per metre of depth: its point is
     ``origin + depth * ray`` with ``depth = focal_baseline / disparity`` (grid pixels).
+    ``sources``: the raw rows the grid reads (:class:`SourceRows`).
     """
 
     row0: int
@@ -206,6 +251,7 @@ class RoadView:
     rays: np.ndarray = field(repr=False)
     rectified: bool
     params: TextureParams
+    sources: SourceRows = field(repr=False)
 
     @staticmethod
     def build(rig: StereoRig, params: TextureParams, rectified: bool) -> RoadView:
@@ -225,7 +271,7 @@ class RoadView:
         rows = np.flatnonzero(seen.any(axis=1))
         if rows.size == 0:  # the camera cannot see the band: no pair yields a point
             return RoadView(0, 0, s, 0, 16, fb, origin, np.zeros((3, 0, 0), np.float32),
-                            rectified, params)  # fmt: skip
+                            rectified, params, SourceRows.whole(rig, 0, 0, rectified))  # fmt: skip
         margin = (sgbm.block_size // 2 + 1) * s  # context for the matcher's window
         row0 = max(0, int(rows[0]) - margin)
         row1 = min(h, int(rows[-1]) + 1 + margin)
@@ -240,7 +286,8 @@ class RoadView:
         u = s * np.arange(w // s, dtype=np.float64) + (s - 1) / 2
         v = row0 + s * np.arange((row1 - row0) // s, dtype=np.float64) + (s - 1) / 2
         rays = _pixel_rays(proj, rot, u, v).astype(np.float32)
-        return RoadView(row0, row1, s, min_d, num_d, fb, origin, rays, rectified, params)
+        sources = SourceRows.build(rig, row0, row1, rectified)
+        return RoadView(row0, row1, s, min_d, num_d, fb, origin, rays, rectified, params, sources)
 
     @property
     def empty(self) -> bool:
@@ -265,27 +312,43 @@ class RoadView:
     def prepare(
         self, left_raw: np.ndarray, right_raw: np.ndarray, rig: StereoRig
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """What the matcher takes from a raw pair: (h, w, 3) uint8 BGR of the left grid and
-        the (h, w) grey grids of both images (demosaiced, rectified, scaled)."""
+        """What the matcher takes from a raw pair: (h, w, 3) uint8 BGR of the left grid (a
+        view of BGRA: its channels are 4 bytes apart) and the (h, w) grey grids of both
+        images (demosaiced, rectified, scaled).
+
+        Only the Bayer rows the grid reads are demosaiced (:class:`SourceRows`), and the
+        left image's grey rides in the fourth channel of its colour: OpenCV remaps four
+        channels in less than half the time of three (bench/RESULTS.md, session 9). Each
+        channel is interpolated on its own, so the pixels are those of separate remaps."""
         if left_raw.ndim != 2 or right_raw.ndim != 2:
             raise GeometryError(f"Bayer images have one channel: {left_raw.shape}")
-        left = cv2.cvtColor(left_raw, cv2.COLOR_BAYER_BG2BGR)
-        grays = [cv2.cvtColor(x, cv2.COLOR_BAYER_BG2GRAY) for x in (left_raw, right_raw)]
-        r0, r1 = self.row0, self.row1
+        src = self.sources
+        if left_raw.shape != src.shape or right_raw.shape != src.shape:
+            src = SourceRows.whole(rig, self.row0, self.row1, self.rectified)
+        left_raw, right_raw = left_raw[src.left :], right_raw[src.right :]
+        left = cv2.cvtColor(left_raw, cv2.COLOR_BAYER_BG2BGRA)
+        gray_left = cv2.cvtColor(left_raw, cv2.COLOR_BAYER_BG2GRAY)
+        gray_right = cv2.cvtColor(right_raw, cv2.COLOR_BAYER_BG2GRAY)
         if self.rectified:
-            m = rig.maps
-            left = cv2.remap(left, m[0][r0:r1], m[1][r0:r1], cv2.INTER_LINEAR)
-            grays = [
-                cv2.remap(g, m[2 * i][r0:r1], m[2 * i + 1][r0:r1], cv2.INTER_LINEAR)
-                for i, g in enumerate(grays)
-            ]
+            m = src.maps
+            cv2.insertChannel(gray_left, left, 3)
+            left = cv2.remap(left, m[0], m[1], cv2.INTER_LINEAR)
+            gray_left = cv2.extractChannel(left, 3)
+            gray_right = cv2.remap(gray_right, m[2], m[3], cv2.INTER_LINEAR)
         else:
-            left, grays = left[r0:r1], [g[r0:r1] for g in grays]
+            r0, r1 = self.row0, self.row1
+            left, gray_left = (
+                left[r0 - src.left : r1 - src.left],
+                gray_left[r0 - src.left : r1 - src.left],
+            )
+            gray_right = gray_right[r0 - src.right : r1 - src.right]
         if self.scale > 1:
             size = (self.rays.shape[2], self.rays.shape[1])
             left = cv2.resize(left, size, interpolation=cv2.INTER_AREA)
-            grays = [cv2.resize(g, size, interpolation=cv2.INTER_AREA) for g in grays]
-        return left, grays[0], grays[1]
+            gray_left, gray_right = (
+                cv2.resize(g, size, interpolation=cv2.INTER_AREA) for g in (gray_left, gray_right)
+            )
+        return left[:, :, :3], gray_left, gray_right
 
     def match(
         self, left_raw: np.ndarray, right_raw: np.ndarray, rig: StereoRig
@@ -351,6 +414,8 @@ def _road_window(
     (3,) vehicle-frame camera centre, ``bgr`` (h, w, 3) uint8, ``pose`` (3,) [x, y, yaw],
     ``limits`` [16 f b, lowest and highest disparity (1/16 px) of the depth band, z_min,
     z_max]. Returns (i0, j0, sums (H, W, 3) RGB, counts (H, W)) as :class:`CellWindow`.
+    ``bgr`` may have any strides (the prepared grid is a view of BGRA): the first pass
+    copies each road pixel's colour, so no contiguous copy of the image is made.
     """
     h, w = disp16.shape
     fb16, z_lo, z_hi = limits[0], limits[3], limits[4]
@@ -360,7 +425,7 @@ def _road_window(
     depth_of = np.empty(max(d_hi - d_lo + 1, 0))
     for d in range(d_lo, d_hi + 1):
         depth_of[d - d_lo] = fb16 / d
-    pixel = np.empty(h * w, np.int32)  # the road pixels, in grid order
+    rgb = np.empty((h * w, 3), np.uint8)  # the road pixels' colours, in grid order
     ci = np.empty(h * w, np.int32)
     cj = np.empty(h * w, np.int32)
     n = 0
@@ -379,20 +444,20 @@ def _road_window(
             y = origin[1] + depth * np.float64(rays[1, v, u])
             a = np.int32(math.floor((pose[0] + c * x - s * y) / resolution))
             b = np.int32(math.floor((pose[1] + s * x + c * y) / resolution))
-            pixel[n], ci[n], cj[n] = v * w + u, a, b
+            ci[n], cj[n] = a, b
+            rgb[n, 0], rgb[n, 1], rgb[n, 2] = bgr[v, u, 2], bgr[v, u, 1], bgr[v, u, 0]
             i0, i1, j0, j1 = min(i0, a), max(i1, a), min(j0, b), max(j1, b)
             n += 1
     if n == 0:
         return 0, 0, np.zeros((0, 0, 3)), np.zeros((0, 0), np.int64)
     sums = np.zeros((i1 - i0 + 1, j1 - j0 + 1, 3))
     counts = np.zeros((i1 - i0 + 1, j1 - j0 + 1), np.int64)
-    colours = np.ascontiguousarray(bgr).reshape(-1, 3)
     for k in range(n):
-        a, b, p = ci[k] - i0, cj[k] - j0, pixel[k]
+        a, b = ci[k] - i0, cj[k] - j0
         counts[a, b] += 1
-        sums[a, b, 0] += colours[p, 2]  # BGR pixel to RGB sums
-        sums[a, b, 1] += colours[p, 1]
-        sums[a, b, 2] += colours[p, 0]
+        sums[a, b, 0] += rgb[k, 0]
+        sums[a, b, 1] += rgb[k, 1]
+        sums[a, b, 2] += rgb[k, 2]
     return int(i0), int(j0), sums, counts
 
 
