@@ -54,10 +54,20 @@ def read_raw(path: Path) -> np.ndarray:
     return raw
 
 
-def _read_pair(pair: tuple[int, Path, Path]) -> tuple[np.ndarray, np.ndarray] | DatasetError:
-    """A pair's raw Bayer images, or the error naming the bad one."""
+def _read_ahead(
+    reader: ThreadPoolExecutor, pair: tuple[int, Path, Path]
+) -> tuple[Future[np.ndarray], Future[np.ndarray]]:
+    """A pair's two images, read at once on the reader's two threads (libdeflate and the
+    unfilter release the GIL): the first pair of a call has nothing else to overlap."""
+    return reader.submit(read_raw, pair[1]), reader.submit(read_raw, pair[2])
+
+
+def _read_pair(
+    ahead: tuple[Future[np.ndarray], Future[np.ndarray]],
+) -> tuple[np.ndarray, np.ndarray] | DatasetError:
+    """A pair's raw Bayer images, or the error naming the bad one (the left first)."""
     try:
-        return read_raw(pair[1]), read_raw(pair[2])
+        return ahead[0].result(), ahead[1].result()
     except DatasetError as exc:
         return exc
 
@@ -128,7 +138,7 @@ class TextureBuilder:
     ) -> int:
         """Process the next ``max_pairs`` pairs (None: all left); returns how many.
 
-        Three steps overlap, each on its own thread, as libdeflate, OpenCV and the compiled
+        Three steps overlap, each on its own threads, as libdeflate, OpenCV and the compiled
         kernels release the GIL: the next pair is read (its PNGs decoded: the largest part
         of what the stage adds to its matcher) while this one is made ready (demosaiced,
         rectified) and matched, and the one before is placed into texture cells and added to
@@ -140,15 +150,15 @@ class TextureBuilder:
         start = self.done
         view = self.view()
         todo = self.pairs[start:end]
-        with ThreadPoolExecutor(1) as reader, ThreadPoolExecutor(1) as placer:
-            ahead = reader.submit(_read_pair, todo[0]) if todo else None
+        with ThreadPoolExecutor(2) as reader, ThreadPoolExecutor(1) as placer:
+            ahead = _read_ahead(reader, todo[0]) if todo else None
             placing: Future[int] | None = None
             for k, (t_ns, _, _) in enumerate(todo):
                 began = time.perf_counter()
                 assert ahead is not None
-                pair = ahead.result()
+                pair = _read_pair(ahead)
                 if k + 1 < len(todo):
-                    ahead = reader.submit(_read_pair, todo[k + 1])
+                    ahead = _read_ahead(reader, todo[k + 1])
                 previous, placing = placing, None
                 if isinstance(pair, DatasetError):  # one bad image must not sink the run
                     self.skipped.append(str(pair))

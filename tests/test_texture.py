@@ -12,6 +12,7 @@ from slam_core.io.paramfiles import read_calibration
 from slam_core.lidar import vehicle_to_world
 from slam_core.texture import (
     RoadView,
+    SourceRows,
     StereoRig,
     TextureMap,
     TextureParams,
@@ -20,6 +21,8 @@ from slam_core.texture import (
     needs_rectification,
     road_points,
 )
+from slam_core.texture_stage import TextureBuilder
+from slam_core.trajectory import Trajectory
 
 SAMPLE = SHARED / "data" / "kaist" / "stereo_sample"
 
@@ -124,6 +127,80 @@ def test_the_kernel_sums_the_cells_the_numpy_path_gives(
         assert ref is not None and window.points == index.size > 10000
         assert (window.i0, window.j0) == (ref.i0, ref.j0)
         assert np.array_equal(window.counts, ref.counts) and np.array_equal(window.sums, ref.sums)
+
+
+def _prepared_plainly(
+    view: RoadView, rig: StereoRig, left_raw: np.ndarray, right_raw: np.ndarray
+) -> list[np.ndarray]:
+    """What :meth:`RoadView.prepare` gives, the plain way: whole images demosaiced, three
+    remaps with the rig's maps, then the scale."""
+    left = cv2.cvtColor(left_raw, cv2.COLOR_BAYER_BG2BGR)
+    grays = [cv2.cvtColor(x, cv2.COLOR_BAYER_BG2GRAY) for x in (left_raw, right_raw)]
+    r0, r1, m = view.row0, view.row1, rig.maps
+    out = [left, *grays]
+    if view.rectified:
+        out = [
+            cv2.remap(x, m[2 * k][r0:r1], m[2 * k + 1][r0:r1], cv2.INTER_LINEAR)
+            for x, k in zip(out, (0, 0, 1), strict=True)
+        ]
+    else:
+        out = [x[r0:r1] for x in out]
+    if view.scale > 1:
+        size = (view.rays.shape[2], view.rays.shape[1])
+        out = [cv2.resize(x, size, interpolation=cv2.INTER_AREA) for x in out]
+    return out
+
+
+@pytest.mark.parametrize(
+    ("rectified", "scale", "pad_rows"),
+    [(True, 1, 0), (True, 2, 0), (False, 1, 0), (False, 2, 0), (True, 1, 2)],
+)
+def test_prepare_from_the_rows_it_reads_gives_the_whole_images_pixels(
+    rig: StereoRig,
+    real_pair: tuple[np.ndarray, np.ndarray],
+    rectified: bool,
+    scale: int,
+    pad_rows: int,
+) -> None:
+    """Demosaicing only the rows the grid reads, and the left grey remapped in the colour's
+    fourth channel, give the pixels of whole images remapped one by one; an image of
+    another size than the calibration's is read whole."""
+    view = RoadView.build(rig, TextureParams(match_scale=scale), rectified=rectified)
+    cut = view.sources
+    assert cut.left > 0 and cut.right > 0 and cut.left % 2 == cut.right % 2 == 0
+    rng = np.random.default_rng(scale)
+    pairs = [real_pair, tuple(rng.integers(0, 256, real_pair[0].shape, np.uint8) for _ in "lr")]
+    for left_raw, right_raw in pairs:
+        if pad_rows:
+            left_raw, right_raw = (
+                np.pad(x, ((0, pad_rows), (0, 0))) for x in (left_raw, right_raw)
+            )
+        ours = view.prepare(left_raw, right_raw, rig)
+        for got, want in zip(ours, _prepared_plainly(view, rig, left_raw, right_raw), strict=True):
+            assert np.array_equal(got, want)
+    whole = SourceRows.whole(rig, view.row0, view.row1, rectified)
+    assert (whole.left, whole.right) == (0, 0)
+
+
+def test_a_pair_with_a_damaged_image_is_skipped_by_name(
+    rig: StereoRig, real_pair: tuple[np.ndarray, np.ndarray], tmp_path: Path
+) -> None:
+    """The two images of a pair are read at once; a damaged one skips its pair with the
+    error naming it (the left one when both are), and the other pairs are placed."""
+    good = [tmp_path / "left.png", tmp_path / "right.png"]
+    for path, image in zip(good, real_pair, strict=True):
+        cv2.imwrite(str(path), image)
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(good[1].read_bytes()[:5000])
+    pairs = [(10, *good), (20, good[0], bad), (30, bad, bad), (40, *good)]
+    trajectory = Trajectory(np.array([0, 50], np.int64), np.zeros((2, 3)))
+    builder = TextureBuilder(pairs, rig, trajectory, TextureParams(rectify=True))
+    assert builder.run(3) == 3 and builder.run() == 1
+    assert builder.processed == 4 and len(builder.skipped) == 2
+    assert all(str(bad) in message for message in builder.skipped)
+    one = TextureBuilder(pairs[:1], rig, trajectory, TextureParams(rectify=True))
+    one.run()
+    assert builder.points == 2 * one.points > 10000
 
 
 def test_parts_merged_in_any_order_equal_one_map() -> None:
