@@ -391,6 +391,8 @@ class RoadView:
     def cell_window(self, disp16: np.ndarray, bgr: np.ndarray, pose: np.ndarray) -> CellWindow:
         """The road pixels' colours summed per texture cell, placed with ``pose`` (3,)
         [x, y, yaw]: :meth:`road_points` and :func:`cell_window` fused in one kernel."""
+        if disp16.size >= NARROW_POINTS:  # the kernel's uint32 sums could overflow
+            raise GeometryError(f"a matching grid of {disp16.shape} is too large")
         i0, j0, sums, counts = _road_window(
             disp16, self.rays, self.origin, bgr, np.asarray(pose, dtype=np.float64),
             self.disparity_limits(), self.params.resolution,
@@ -413,7 +415,8 @@ def _road_window(
     ``disp16`` (h, w) int16 disparity in 1/16 px, ``rays`` (3, h, w) float32, ``origin``
     (3,) vehicle-frame camera centre, ``bgr`` (h, w, 3) uint8, ``pose`` (3,) [x, y, yaw],
     ``limits`` [16 f b, lowest and highest disparity (1/16 px) of the depth band, z_min,
-    z_max]. Returns (i0, j0, sums (H, W, 3) RGB, counts (H, W)) as :class:`CellWindow`.
+    z_max]. Returns (i0, j0, sums (H, W, 3) uint32 RGB, counts (H, W) int32) as
+    :class:`CellWindow` (exact while the grid has fewer than ``NARROW_POINTS`` pixels).
     ``bgr`` may have any strides (the prepared grid is a view of BGRA): the first pass
     copies each road pixel's colour, so no contiguous copy of the image is made.
     """
@@ -449,9 +452,9 @@ def _road_window(
             i0, i1, j0, j1 = min(i0, a), max(i1, a), min(j0, b), max(j1, b)
             n += 1
     if n == 0:
-        return 0, 0, np.zeros((0, 0, 3)), np.zeros((0, 0), np.int64)
-    sums = np.zeros((i1 - i0 + 1, j1 - j0 + 1, 3))
-    counts = np.zeros((i1 - i0 + 1, j1 - j0 + 1), np.int64)
+        return 0, 0, np.zeros((0, 0, 3), np.uint32), np.zeros((0, 0), np.int32)
+    sums = np.zeros((i1 - i0 + 1, j1 - j0 + 1, 3), np.uint32)
+    counts = np.zeros((i1 - i0 + 1, j1 - j0 + 1), np.int32)
     for k in range(n):
         a, b = ci[k] - i0, cj[k] - j0
         counts[a, b] += 1
@@ -465,8 +468,9 @@ def _road_window(
 class CellWindow:
     """Colour sums and counts of a block of texture cells: cells [i0, i0 + h) x [j0, j0 + w).
 
-    ``sums`` (h, w, 3) float64 RGB sums (of integers 0..255, so exact and order-free),
-    ``counts`` (h, w) int64.
+    ``sums`` (h, w, 3) RGB sums (of integers 0..255, so exact and order-free): uint32 from
+    the kernel (:meth:`RoadView.cell_window`), float64 from :func:`cell_window`;
+    ``counts`` (h, w) int32 or int64.
     """
 
     i0: int
@@ -494,12 +498,20 @@ def cell_window(world_xy: np.ndarray, rgb: np.ndarray, resolution: float) -> Cel
     return CellWindow(int(lo[0]), int(lo[1]), sums.reshape(h, w, 3), counts)
 
 
+# A tile's uint32 sums are exact while it holds fewer points than this (each adds at most
+# 255 per channel); its int32 counts too.
+NARROW_POINTS = 2**32 // 255
+
+
 class TextureMap:
     """Running mean of colour per cell, stored in square tiles created as points arrive.
 
     Cells are ``resolution`` metres; cell (i, j) covers x in [i r, (i + 1) r) and y in
-    [j r, (j + 1) r). Each tile keeps per-cell colour sums (RGB, float64) and counts
-    (int64); a merged tile keeps them as uint32 and int32 where exact (:meth:`merge`).
+    [j r, (j + 1) r). Each tile keeps per-cell colour sums (RGB) and counts: uint32 and
+    int32 while they are exact (a tile made by integer windows, under ``NARROW_POINTS``
+    points, or merged, :meth:`merge`), else float64 and int64. A new tile's pages are
+    touched first as points arrive, and the narrow form halves that cost (bench/RESULTS.md,
+    session 9) as well as the memory.
     """
 
     def __init__(self, resolution: float, tile_cells: int = 256) -> None:
@@ -509,6 +521,7 @@ class TextureMap:
         self.tile = tile_cells
         self.sums: dict[tuple[int, int], np.ndarray] = {}
         self.counts: dict[tuple[int, int], np.ndarray] = {}
+        self._points: dict[tuple[int, int], int] = {}  # points in a narrow tile, once known
 
     def add(self, world_xy: np.ndarray, rgb: np.ndarray) -> None:
         """Add (N, 2) world points in metres with their (N, 3) RGB colours (0..255)."""
@@ -518,6 +531,7 @@ class TextureMap:
 
     def add_window(self, window: CellWindow) -> None:
         """Add a block of cell sums and counts into the tiles it overlaps."""
+        integer = window.sums.dtype.kind in "iu"
         t = self.tile
         h, w = window.counts.shape
         for ti in range(window.i0 // t, (window.i0 + h - 1) // t + 1):
@@ -526,21 +540,38 @@ class TextureMap:
                 a1, b1 = min(window.i0 + h, (ti + 1) * t), min(window.j0 + w, (tj + 1) * t)
                 src = np.s_[a0 - window.i0 : a1 - window.i0, b0 - window.j0 : b1 - window.j0]
                 counts = window.counts[src]
-                if not counts.any():
+                points = int(counts.sum())
+                if points == 0:
                     continue  # tiles exist only where points arrived
                 dst = np.s_[a0 - ti * t : a1 - ti * t, b0 - tj * t : b1 - tj * t]
-                self._tile_counts(ti, tj)[dst] += counts
+                self._tile(ti, tj, points, integer)[dst] += counts
                 self._tile_sums(ti, tj)[dst] += window.sums[src]
 
-    def _tile_counts(self, ti: int, tj: int) -> np.ndarray:
+    def _tile(self, ti: int, tj: int, points: int, integer: bool) -> np.ndarray:
+        """The (t, t) counts of a tile about to take ``points`` more points, made or widened
+        so its sums stay exact: narrow only for integer colours and while under
+        ``NARROW_POINTS`` points in all."""
         key = (ti, tj)
         if key not in self.counts:
-            self.sums[key] = np.zeros((self.tile * self.tile, 3))
-            self.counts[key] = np.zeros(self.tile * self.tile, dtype=np.int64)
-        elif self.counts[key].dtype != np.int64:  # a merged tile takes points again
-            self.sums[key] = self.sums[key].astype(np.float64)
-            self.counts[key] = self.counts[key].astype(np.int64)
+            narrow = integer and points < NARROW_POINTS
+            self.sums[key] = np.zeros((self.tile * self.tile, 3), np.uint32 if narrow else float)
+            self.counts[key] = np.zeros(self.tile * self.tile, np.int32 if narrow else np.int64)
+            if narrow:
+                self._points[key] = points
+        elif self.counts[key].dtype != np.int64:
+            total = self._points.pop(key, None)
+            if total is None:  # merged narrow
+                total = int(self.counts[key].sum())
+            if integer and total + points < NARROW_POINTS:
+                self._points[key] = total + points
+            else:
+                self.sums[key] = self.sums[key].astype(np.float64)
+                self.counts[key] = self.counts[key].astype(np.int64)
         return self.counts[key].reshape(self.tile, self.tile)
+
+    def _tile_counts(self, ti: int, tj: int) -> np.ndarray:
+        """A tile's (t, t) counts in the wide form (float64 sums, int64 counts)."""
+        return self._tile(ti, tj, 0, integer=False)
 
     def _tile_sums(self, ti: int, tj: int) -> np.ndarray:
         return self.sums[(ti, tj)].reshape(self.tile, self.tile, 3)
@@ -561,6 +592,7 @@ class TextureMap:
                 counts += self.counts[key]
                 sums += self.sums[key]
             self.counts[key], self.sums[key] = _narrowed(counts, sums)
+            self._points.pop(key, None)
 
     def cells_covered(self) -> int:
         return int(sum(int((c > 0).sum()) for c in self.counts.values()))

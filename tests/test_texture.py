@@ -11,6 +11,8 @@ from slam_core.calibration import CameraModel, Extrinsic
 from slam_core.io.paramfiles import read_calibration
 from slam_core.lidar import vehicle_to_world
 from slam_core.texture import (
+    NARROW_POINTS,
+    CellWindow,
     RoadView,
     SourceRows,
     StereoRig,
@@ -219,6 +221,37 @@ def test_parts_merged_in_any_order_equal_one_map() -> None:
             merged.merge(parts[i])
         a, b = merged.state_dict(), whole.state_dict()
         assert all(np.array_equal(a[k], b[k]) for k in a)
+
+
+def test_integer_windows_keep_narrow_tiles_until_they_could_overflow() -> None:
+    """Tiles made by the kernel's integer windows are uint32 / int32 and equal to the wide
+    sums; a float window, or a tile's points reaching ``NARROW_POINTS``, widens the tile
+    first, so no sum wraps around."""
+    rng = np.random.default_rng(9)
+    narrow, wide = TextureMap(0.1, tile_cells=16), TextureMap(0.1, tile_cells=16)
+    for _ in range(5):
+        counts = rng.integers(0, 4, (20, 30)).astype(np.int32)
+        sums = (counts[..., None] * rng.integers(0, 256, (20, 30, 3))).astype(np.uint32)
+        i0, j0 = (int(x) for x in rng.integers(-40, 40, 2))
+        narrow.add_window(CellWindow(i0, j0, sums, counts))
+        wide.add_window(CellWindow(i0, j0, sums.astype(float), counts.astype(np.int64)))
+    assert {a.dtype for a in narrow.sums.values()} == {np.dtype(np.uint32)}
+    assert {a.dtype for a in wide.sums.values()} == {np.dtype(np.float64)}
+    a, b = narrow.state_dict(), wide.state_dict()
+    assert all(np.array_equal(a[k], b[k]) and a[k].dtype == b[k].dtype for k in a)
+    for got, want in zip(narrow.mean_image(), wide.mean_image(), strict=True):
+        assert np.array_equal(got, want)
+    # One cell near the limit: the next window widens its tile before adding.
+    full = TextureMap(0.1, tile_cells=16)
+    big = NARROW_POINTS - 10
+    full.add_window(CellWindow(0, 0, np.full((1, 1, 3), 255 * big, np.uint32),
+                               np.full((1, 1), big, np.int32)))  # fmt: skip
+    assert full.sums[(0, 0)].dtype == np.uint32
+    full.add_window(CellWindow(0, 0, np.full((1, 1, 3), 255 * 20, np.uint32),
+                               np.full((1, 1), 20, np.int32)))  # fmt: skip
+    assert full.sums[(0, 0)].dtype == np.float64
+    assert full.sums[(0, 0)][0, 0] == 255 * (big + 20) > 2**32
+    assert full.counts[(0, 0)][0] == big + 20
 
 
 def test_texture_is_a_running_mean_not_an_overwrite() -> None:
