@@ -32,6 +32,8 @@ from slam_core import se2
 from slam_core.posegraph_match import PlacedScans, path_cloud
 from slam_core.posegraph_odometry import calibrated_odometry, travelled
 
+_DAMPING = 1e-9 * np.eye(3)  # keeps a registration's normal equations invertible
+
 
 @dataclass(frozen=True)
 class LidarScaleParams:
@@ -197,12 +199,13 @@ def _icp(
         dq = np.column_stack([-s * q[:, 0] - c * q[:, 1], c * q[:, 0] - s * q[:, 1]])
         jac = np.column_stack([n, np.einsum("pi,pi->p", n, dq)])
         w = 1.0 / (1.0 + (r / p.cauchy) ** 2)
-        h = (jac * w[:, None]).T @ jac
+        weighted = (jac * w[:, None]).T
+        h = weighted @ jac
         if it == 0 and along is not None and _along_information(h, along) < p.min_information:
             return None
         if screen:
             return x, h
-        step = -np.linalg.solve(h + 1e-9 * np.eye(3), (jac * w[:, None]).T @ r)
+        step = -np.linalg.solve(h + _DAMPING, weighted @ r)
         x += step
         if it >= p.reach_iterations * len(p.reach) - 1 and np.abs(step).max() < p.tolerance:
             break
@@ -212,7 +215,7 @@ def _icp(
 def _along_information(h: np.ndarray, along: np.ndarray) -> float:
     """Information (3, 3) ``h`` on the translation along the unit direction ``along`` (2,),
     the heading and the other direction marginalised out."""
-    cov = np.linalg.inv(h + 1e-9 * np.eye(3))[:2, :2]
+    cov = np.linalg.inv(h + _DAMPING)[:2, :2]
     return 1.0 / float(along @ cov @ along)
 
 

@@ -22,6 +22,7 @@ graph and ordering, so the same graph gives the same bytes.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import gtsam
@@ -128,6 +129,39 @@ def _noise(info: np.ndarray) -> gtsam.noiseModel.Base:
     return gtsam.noiseModel.Gaussian.Information(np.ascontiguousarray(info))
 
 
+class _Factors:
+    """The GTSAM factors of ``edges``, made once and reused by every solve of the same
+    edges (the DCS parameter changes only the loops' kernels): each plain edge's
+    ``BetweenFactorPose2``, each robust edge's Gaussian noise."""
+
+    def __init__(self, edges: Edges) -> None:
+        self.edges = edges
+        self._robust = edges.robust.tolist()
+        self._ends = list(zip(edges.i.tolist(), edges.j.tolist(), strict=True))
+        self._z = [gtsam.Pose2(*z) for z in edges.z.tolist()]
+        noises = [_noise(edges.info[e]) for e in range(len(edges))]
+        self._noise = noises
+        self._plain = [
+            None if robust else gtsam.BetweenFactorPose2(i, j, z, noise)
+            for robust, (i, j), z, noise in zip(
+                self._robust, self._ends, self._z, noises, strict=True
+            )
+        ]
+
+    def graph(self, prior: gtsam.PriorFactorPose2, phi: float) -> gtsam.NonlinearFactorGraph:
+        """The graph: ``prior``, then the edges in order, the robust ones under DCS(``phi``)."""
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(prior)
+        kernel = gtsam.noiseModel.mEstimator.DCS.Create(phi)
+        for e, factor in enumerate(self._plain):
+            if factor is None:
+                i, j = self._ends[e]
+                noise = gtsam.noiseModel.Robust.Create(kernel, self._noise[e])
+                factor = gtsam.BetweenFactorPose2(i, j, self._z[e], noise)
+            graph.add(factor)
+        return graph
+
+
 def solve(
     poses: np.ndarray,
     edges: Edges,
@@ -139,6 +173,19 @@ def solve(
     """(N, 3) poses minimising the edges' (robust) chi2 from the start ``poses`` (N, 3);
     node ``fixed`` is held by a prior of 1 mm / 1e-4 rad. ``phi`` is the DCS parameter of
     the loop edges (larger: more tolerant). GTSAM batch Levenberg-Marquardt."""
+    return solve_annealed(poses, edges, (phi,), iterations, relative_tolerance, fixed)
+
+
+def solve_annealed(
+    poses: np.ndarray,
+    edges: Edges,
+    phis: Sequence[float],
+    iterations: int = 100,
+    relative_tolerance: float = 1e-7,
+    fixed: int = 0,
+) -> np.ndarray:
+    """``solve`` once per DCS parameter of ``phis`` in turn, each from the last's result
+    (the same bits as calling ``solve`` so; the factors are made once)."""
     x0 = np.asarray(poses, dtype=np.float64)
     n = x0.shape[0]
     if x0.ndim != 2 or x0.shape[1] != 3:
@@ -147,28 +194,31 @@ def solve(
         return x0.copy()
     if edges.i.min() < 0 or max(edges.i.max(), edges.j.max()) >= n:
         raise GeometryError(f"edges refer to nodes outside 0..{n - 1}")
-    graph = gtsam.NonlinearFactorGraph()
-    graph.add(
-        gtsam.PriorFactorPose2(
-            fixed,
-            gtsam.Pose2(*x0[fixed]),
-            gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-3, 1e-3, 1e-4])),
-        )
+    factors = _Factors(edges)
+    for phi in phis:
+        x0 = _solved(x0, factors, phi, iterations, relative_tolerance, fixed)
+    return x0
+
+
+def _solved(
+    x0: np.ndarray,
+    factors: _Factors,
+    phi: float,
+    iterations: int,
+    relative_tolerance: float,
+    fixed: int,
+) -> np.ndarray:
+    """One batch Levenberg-Marquardt solve of ``factors`` from ``x0`` (N, 3)."""
+    n = x0.shape[0]
+    prior = gtsam.PriorFactorPose2(
+        fixed,
+        gtsam.Pose2(*x0[fixed]),
+        gtsam.noiseModel.Diagonal.Sigmas(np.array([1e-3, 1e-3, 1e-4])),
     )
-    kernel = gtsam.noiseModel.mEstimator.DCS.Create(phi)
-    robust = edges.robust
-    for e in range(len(edges)):
-        noise = _noise(edges.info[e])
-        if robust[e]:
-            noise = gtsam.noiseModel.Robust.Create(kernel, noise)
-        graph.add(
-            gtsam.BetweenFactorPose2(
-                int(edges.i[e]), int(edges.j[e]), gtsam.Pose2(*edges.z[e]), noise
-            )
-        )
+    graph = factors.graph(prior, phi)
     initial = gtsam.Values()
-    for q in range(n):
-        initial.insert(q, gtsam.Pose2(*x0[q]))
+    for q, pose in enumerate(x0.tolist()):
+        initial.insert(q, gtsam.Pose2(*pose))
     lm = gtsam.LevenbergMarquardtParams()
     lm.setMaxIterations(iterations)
     lm.setRelativeErrorTol(relative_tolerance)

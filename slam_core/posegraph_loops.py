@@ -747,9 +747,7 @@ def optimise_keyframes(
 
 def _solve_annealed(x: np.ndarray, edges: pg.Edges, p: BackendParams) -> np.ndarray:
     """The graph solved with the loops' DCS parameter annealed down to ``dcs_phi``."""
-    for phi in (*p.dcs_anneal, p.dcs_phi):
-        x = pg.solve(x, edges, phi)
-    return x
+    return pg.solve_annealed(x, edges, (*p.dcs_anneal, p.dcs_phi))
 
 
 def anchored(corrected: np.ndarray, reference: np.ndarray, weights: np.ndarray) -> np.ndarray:

@@ -125,6 +125,15 @@ def test_loop_closes_drift_and_false_loop_is_switched_off() -> None:
     after = np.linalg.norm(out[:, :2] - truth[:, :2], axis=1).max()
     assert before > 1.0 and after < 0.1 * before
     assert pg.edge_weights(out, edges, 5.0)[-1] < 0.01
+    # one set of factors for the whole annealing: the bits of a solve per parameter, with
+    # a plain edge after the loops too (the factors keep the edges' order)
+    edges.add(3, 4, se2.between(drifted[3], drifted[4]), pg.information(0.05, 0.01), pg.ODOMETRY)
+    step_by_step = drifted
+    for phi in (1e4, 1e3, 1e2, 5.0):
+        step_by_step = pg.solve(step_by_step, edges, phi)
+    annealed = pg.solve_annealed(drifted, edges, (1e4, 1e3, 1e2, 5.0))
+    assert annealed.tobytes() == step_by_step.tobytes()
+    assert not np.array_equal(annealed, out)  # the extra edge moved it: the test can fail
 
 
 # --- keyframes --------------------------------------------------------------------------
