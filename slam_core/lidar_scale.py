@@ -26,13 +26,10 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial import cKDTree
 
-from slam_core import se2
+from slam_core import icp, se2
 from slam_core.posegraph_match import PlacedScans, path_cloud
 from slam_core.posegraph_odometry import calibrated_odometry, travelled
-
-_DAMPING = 1e-9 * np.eye(3)  # keeps a registration's normal equations invertible
 
 
 @dataclass(frozen=True)
@@ -61,7 +58,7 @@ class LidarScaleParams:
     min_pairs: int = 10  # fewer informative pairs: no measurement
     round_pairs: int = 200  # the pairs registered in full: the most informative
     rounds: int = 2  # clouds rebuilt with the estimate and these registered again
-    # Pairs registered on this many threads (KD-tree queries and most array work release
+    # Pairs registered on this many threads (the compiled registration releases
     # the GIL); the result does not depend on it.
     threads: int = 2
 
@@ -85,45 +82,31 @@ class LidarScale:
         }
 
 
-def line_normals(
-    points: np.ndarray, tree: cKDTree, p: LidarScaleParams
-) -> tuple[np.ndarray, np.ndarray]:
+def line_normals(points: np.ndarray, p: LidarScaleParams) -> tuple[np.ndarray, np.ndarray]:
     """(P, 2) unit normals of ``points`` (P, 2) and (P,) whether each point's neighbourhood
-    is a line (its normal means something)."""
-    k = min(p.neighbours, points.shape[0])
-    d, idx = tree.query(points, k=k)
-    near = points[idx]
-    nb = near - near.mean(axis=1, keepdims=True)
-    cov = np.einsum("pki,pkj->pij", nb, nb) / k
-    w, v = np.linalg.eigh(cov)
-    flat = w[:, 0] / np.maximum(w[:, 1], 1e-12)
-    return v[:, :, 0], (flat < p.max_flatness) & (d[:, -1] < p.neighbour_reach)
+    is a line (its normal means something): ``slam_core.icp.line_normals``."""
+    return icp.line_normals(
+        points, min(p.neighbours, points.shape[0]), p.neighbour_reach, p.max_flatness
+    )
 
 
 class _Cloud:
-    """A cloud (P, 2) and what a registration needs of it as the target (its KD-tree) or
-    as the source (its normals), each made on first use: a keyframe's cloud serves every
-    pair it is in and, placed by the same poses, the screening and the first full round.
-    Threads may share one: two that make the same part at once store equal arrays."""
+    """A cloud (P, 2) and what a registration needs of it as the source (its normals),
+    made on first use: a keyframe's cloud serves every pair it is in and, placed by the
+    same poses, the screening and the first full round. Threads may share one: two that
+    make the normals at once store equal arrays."""
 
     def __init__(self, points: np.ndarray, p: LidarScaleParams) -> None:
         self.points = points
         self._p = p
-        self._tree: cKDTree | None = None
         self._normals: tuple[np.ndarray, np.ndarray] | None = None
-
-    @property
-    def tree(self) -> cKDTree:
-        if self._tree is None:
-            self._tree = cKDTree(self.points)
-        return self._tree
 
     @property
     def normals(self) -> tuple[np.ndarray, np.ndarray]:
         """(P, 2) ``line_normals`` of the points and (L,) the indices of those on a line
         (the only ones a registration matches)."""
         if self._normals is None:
-            normals, ok = line_normals(self.points, self.tree, self._p)
+            normals, ok = line_normals(self.points, self._p)
             self._normals = normals, np.flatnonzero(ok)
         return self._normals
 
@@ -178,45 +161,31 @@ def _icp(
     along: np.ndarray | None,
     screen: bool,
 ) -> tuple[np.ndarray, np.ndarray] | None:
-    """``register`` on the clouds' parts (made once per cloud)."""
-    src, dst, tree = source.points, target.points, target.tree
+    """``register`` on the clouds' parts (made once per cloud): ``slam_core.icp.icp``."""
     normals, lines = source.normals
-    x = np.asarray(guess, dtype=np.float64).copy()
-    h = np.zeros((3, 3))
-    for it in range(p.iterations):
-        reach = p.reach[min(it // p.reach_iterations, len(p.reach) - 1)]
-        c, s = np.cos(x[2]), np.sin(x[2])
-        rot = np.array([[c, s], [-s, c]])  # row vectors: q @ rot is R q
-        moved = src @ rot + x[:2]  # all points: the same product as ever, row for row
-        d, j = tree.query(moved[lines], distance_upper_bound=reach)
-        hit = np.isfinite(d)
-        m = lines[hit]
-        if m.size < p.min_matches:
-            return None
-        n = normals[m] @ rot
-        r = np.einsum("pi,pi->p", moved[m] - dst[j[hit]], n)
-        q = src[m]
-        dq = np.column_stack([-s * q[:, 0] - c * q[:, 1], c * q[:, 0] - s * q[:, 1]])
-        jac = np.column_stack([n, np.einsum("pi,pi->p", n, dq)])
-        w = 1.0 / (1.0 + (r / p.cauchy) ** 2)
-        weighted = (jac * w[:, None]).T
-        h = weighted @ jac
-        if it == 0 and along is not None and _along_information(h, along) < p.min_information:
-            return None
-        if screen:
-            return x, h
-        step = -np.linalg.solve(h + _DAMPING, weighted @ r)
-        x += step
-        if it >= p.reach_iterations * len(p.reach) - 1 and np.abs(step).max() < p.tolerance:
-            break
-    return x, h
+    status, x, h = icp.icp(
+        source.points,
+        normals,
+        lines,
+        target.points,
+        np.asarray(guess, dtype=np.float64),
+        np.asarray(p.reach, dtype=np.float64),
+        p.reach_iterations,
+        p.iterations,
+        p.tolerance,
+        p.cauchy,
+        p.min_matches,
+        np.zeros(0) if along is None else np.asarray(along, dtype=np.float64),
+        p.min_information,
+        screen,
+    )
+    return (x, h) if status == icp.DONE else None
 
 
 def _along_information(h: np.ndarray, along: np.ndarray) -> float:
     """Information (3, 3) ``h`` on the translation along the unit direction ``along`` (2,),
     the heading and the other direction marginalised out."""
-    cov = np.linalg.inv(h + _DAMPING)[:2, :2]
-    return 1.0 / float(along @ cov @ along)
+    return float(icp.along_information(h, np.asarray(along, dtype=np.float64)))
 
 
 def chord_pairs(dist: np.ndarray, p: LidarScaleParams) -> np.ndarray:
