@@ -143,6 +143,9 @@ class BackendParams:
     query_points: int = 400  # at most this many query points (evenly subsampled)
     submap_half: float = 10.0  # the submap: keyframes within this of path around j
     max_candidates: int = 2  # distinct earlier visits per query per round
+    # candidates matched on this many threads (the numba matcher and OpenCV's distance
+    # transform release the GIL); the loops found do not depend on it
+    threads: int = 2
     # --- matching ----------------------------------------------------------------------
     coarse_resolution: float = 0.4
     coarse_sigma: float = 0.6
@@ -787,6 +790,20 @@ def with_loops(base: pg.Edges, loops: Sequence[Loop], p: BackendParams) -> pg.Ed
     return edges
 
 
+@dataclass(frozen=True)
+class _Candidate:
+    """A loop candidate of a round: query ``i``, earlier keyframe ``j`` on the submap
+    centred on ``c``, the coarse search's ``reach`` (m) and yaw (deg), and the prior
+    covariance (3, 3) of the correction the verification gates on."""
+
+    i: int
+    j: int
+    c: int
+    reach: float
+    yaw_deg: float
+    prior_cov: np.ndarray
+
+
 def _detect(
     x: np.ndarray,
     points: Sequence[np.ndarray],
@@ -798,15 +815,47 @@ def _detect(
     stats: LoopStats,
     p: BackendParams,
 ) -> list[Loop]:
-    """One round of candidates, matching and per-match verification."""
-    new: list[Loop] = []
+    """One round of candidates, matching and per-match verification: the candidates in
+    query order, matched on ``p.threads`` threads, verified in that order (the same loops
+    and counts whatever the threads)."""
+    plan = _candidates(x, points, dist, to_anchor, queries, submaps, tested, stats, p)
+    runs = np.array_split(np.arange(len(plan)), max(1, min(p.threads, len(plan))))
+    if len(runs) > 1:
+        with ThreadPoolExecutor(len(runs)) as pool:
+            parts = list(
+                pool.map(lambda run: _matches(plan, run, x, points, dist, submaps, p), runs)
+            )
+    else:
+        parts = [_matches(plan, run, x, points, dist, submaps, p) for run in runs]
     loop_cov_j = np.diag(
         [p.loop_sigma_xy**2, p.loop_sigma_xy**2, math.radians(p.loop_sigma_yaw_deg) ** 2]
     )
-    fine_search = Search(
-        p.fine_resolution, p.fine_sigma, p.fine_search, p.fine_search_yaw_deg, p.fine_yaw_step_deg
-    )
-    placed = PlacedScans(x, points)  # the query clouds overlap: each scan placed once
+    new: list[Loop] = []
+    for cand, m in zip(plan, [m for part in parts for m in part], strict=True):
+        if m is None:
+            continue
+        stats.matched += 1
+        why = verify_match(m, x[cand.i], cand.prior_cov, p)
+        if why is not None:
+            setattr(stats, why, getattr(stats, why) + 1)
+            continue
+        new.append(Loop(cand.j, cand.i, se2.between(x[cand.j], m.pose), loop_cov_j))
+    return new
+
+
+def _candidates(
+    x: np.ndarray,
+    points: Sequence[np.ndarray],
+    dist: np.ndarray,
+    to_anchor: np.ndarray,
+    queries: np.ndarray,
+    submaps: Submaps,
+    tested: set[tuple[int, int]],
+    stats: LoopStats,
+    p: BackendParams,
+) -> list[_Candidate]:
+    """The round's candidates not tested before, in query order (counted in ``stats``)."""
+    plan: list[_Candidate] = []
     for i in queries.tolist():
         if points[i].shape[0] < p.min_points:
             continue
@@ -816,39 +865,59 @@ def _detect(
         travel = np.minimum(dist[i] - dist, to_anchor[i] + to_anchor)
         s_pos, s_yaw = chain_sigma(travel, p)
         reach = np.clip(p.gate_sigmas * s_pos, p.min_search_xy, p.search_xy)
-        guess = x[i]
         for j in loop_candidates(x, i, dist, reach, p):
             c = submaps.centre(j)
             if (i, c) in tested:
                 continue
             tested.add((i, c))
             stats.candidates += 1
-            fields = submaps.fields(c)
-            cloud = _query_cloud(placed, dist, i, p)
-            if fields is None or cloud.shape[0] < p.min_points:
-                continue
             yaw_gate = math.degrees(p.gate_sigmas * float(s_yaw[j]))
-            coarse_search = Search(
-                p.coarse_resolution,
-                p.coarse_sigma,
-                float(reach[j]),
-                min(p.search_yaw_deg, max(2.0, yaw_gate)),
-                p.coarse_yaw_step_deg,
-            )
-            m = match(
+            yaw = min(p.search_yaw_deg, max(2.0, yaw_gate))
+            prior = chain_cov(np.array(travel[j]), p)
+            plan.append(_Candidate(i, j, c, float(reach[j]), yaw, prior))
+    return plan
+
+
+def _matches(
+    plan: Sequence[_Candidate],
+    run: np.ndarray,
+    x: np.ndarray,
+    points: Sequence[np.ndarray],
+    dist: np.ndarray,
+    submaps: Submaps,
+    p: BackendParams,
+) -> list[Match | None]:
+    """The matches of the candidates ``plan[run]`` (a contiguous run: its submaps are
+    mostly the same few, kept in a cache of its own); ``None`` where the submap or the
+    query cloud is too small."""
+    mine = Submaps(submaps.scans, submaps.dist, p, submaps.keep)
+    fine_search = Search(
+        p.fine_resolution, p.fine_sigma, p.fine_search, p.fine_search_yaw_deg, p.fine_yaw_step_deg
+    )
+    placed = PlacedScans(x, points)  # the query clouds overlap: each scan placed once
+    clouds: dict[int, np.ndarray] = {}
+    out: list[Match | None] = []
+    for cand in (plan[k] for k in run.tolist()):
+        fields = mine.fields(cand.c)
+        if cand.i not in clouds:
+            clouds[cand.i] = _query_cloud(placed, dist, cand.i, p)
+        cloud = clouds[cand.i]
+        if fields is None or cloud.shape[0] < p.min_points:
+            out.append(None)
+            continue
+        coarse_search = Search(
+            p.coarse_resolution, p.coarse_sigma, cand.reach, cand.yaw_deg, p.coarse_yaw_step_deg
+        )
+        out.append(
+            match(
                 fields[0],
                 fields[1],
                 coarse_search,
                 fine_search,
-                guess,
+                x[cand.i],
                 cloud,
                 p.exclusion,
                 math.radians(p.exclusion_yaw_deg),
             )
-            stats.matched += 1
-            why = verify_match(m, guess, chain_cov(np.array(travel[j]), p), p)
-            if why is not None:
-                setattr(stats, why, getattr(stats, why) + 1)
-                continue
-            new.append(Loop(j, i, se2.between(x[j], m.pose), loop_cov_j))
-    return new
+        )
+    return out

@@ -218,6 +218,15 @@ def test_revisit_drive_is_corrected_and_no_false_loop_is_kept() -> None:
     before, after = _rmse(drifted, truth), _rmse(result.poses, truth)
     assert before > 0.5  # the drift the front end leaves: 2.8 m off on its return
     assert after < 0.1 and after < 0.1 * before
+    # candidates matched on one thread or three: the same loops, counts and poses
+    for threads in (1, 3):
+        other = pl.optimise_keyframes(
+            pm.KeyframeScans(drifted, points, np.zeros(2)), dataclasses.replace(p, threads=threads)
+        )
+        assert other.stats == result.stats and other.poses.tobytes() == result.poses.tobytes()
+        assert [(lp.j, lp.i, lp.z.tobytes()) for lp in other.loops] == [
+            (lp.j, lp.i, lp.z.tobytes()) for lp in result.loops
+        ]
 
 
 def test_uncertainty_spanning_two_look_alike_intersections_closes_no_loop() -> None:
