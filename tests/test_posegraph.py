@@ -125,6 +125,15 @@ def test_loop_closes_drift_and_false_loop_is_switched_off() -> None:
     after = np.linalg.norm(out[:, :2] - truth[:, :2], axis=1).max()
     assert before > 1.0 and after < 0.1 * before
     assert pg.edge_weights(out, edges, 5.0)[-1] < 0.01
+    # one set of factors for the whole annealing: the bits of a solve per parameter, with
+    # a plain edge after the loops too (the factors keep the edges' order)
+    edges.add(3, 4, se2.between(drifted[3], drifted[4]), pg.information(0.05, 0.01), pg.ODOMETRY)
+    step_by_step = drifted
+    for phi in (1e4, 1e3, 1e2, 5.0):
+        step_by_step = pg.solve(step_by_step, edges, phi)
+    annealed = pg.solve_annealed(drifted, edges, (1e4, 1e3, 1e2, 5.0))
+    assert annealed.tobytes() == step_by_step.tobytes()
+    assert not np.array_equal(annealed, out)  # the extra edge moved it: the test can fail
 
 
 # --- keyframes --------------------------------------------------------------------------
@@ -209,6 +218,15 @@ def test_revisit_drive_is_corrected_and_no_false_loop_is_kept() -> None:
     before, after = _rmse(drifted, truth), _rmse(result.poses, truth)
     assert before > 0.5  # the drift the front end leaves: 2.8 m off on its return
     assert after < 0.1 and after < 0.1 * before
+    # candidates matched on one thread or three: the same loops, counts and poses
+    for threads in (1, 3):
+        other = pl.optimise_keyframes(
+            pm.KeyframeScans(drifted, points, np.zeros(2)), dataclasses.replace(p, threads=threads)
+        )
+        assert other.stats == result.stats and other.poses.tobytes() == result.poses.tobytes()
+        assert [(lp.j, lp.i, lp.z.tobytes()) for lp in other.loops] == [
+            (lp.j, lp.i, lp.z.tobytes()) for lp in result.loops
+        ]
 
 
 def test_uncertainty_spanning_two_look_alike_intersections_closes_no_loop() -> None:
