@@ -180,14 +180,6 @@ class BackendParams:
     # along the road (0.13-0.19 m on the matrix's mixed and suburb 100 Hz s3): its
     # along-track variance in the graph grows by this std squared (m; 0: off)
     loop_opposite_sigma_along: float = 0.0
-    # the kept loops re-matched once their rounds are done, on the loop-closed poses, with
-    # a query cloud of the keyframes within ``loop_refine_half`` m of path (0: off) on a
-    # fine submap of those within ``loop_refine_submap`` m of ``j``: a longer baseline
-    # for a loop's heading than detection's 2 m (off: it takes city 100 Hz s1 over the
-    # line, bench/RESULTS.md, session 9)
-    loop_refine_half: float = 0.0
-    loop_refine_submap: float = 20.0
-    loop_refine_points: int = 2000
     # --- optimisation ------------------------------------------------------------------
     dcs_phi: float = 5.0
     dcs_anneal: tuple[float, ...] = (1e4, 1e3, 1e2)
@@ -216,8 +208,6 @@ class BackendParams:
             "fine_search",
             "exclusion",
             "loop_sigma_xy",
-            "loop_refine_half",
-            "loop_refine_submap",
             "group_travel",
             "pcm_travel",
         )
@@ -724,10 +714,6 @@ def optimise_keyframes(
         edges = with_loops(base, loops, p)
         x = _solve_annealed(x, edges, p)
     stats.accepted = len(loops)
-    if p.loop_refine_half > 0 and loops:
-        loops = refined_loops(scans.at(x), loops, dist, p)
-        edges = with_loops(base, loops, p)
-        x = _solve_annealed(x, edges, p)
     if p.recalibrate and raw_odometry is not None and t_s is not None and loops:
         # the calibration fitted to the loop-closed keyframes, its chain re-solved (more
         # rounds of detection after it, or afresh from the filter's poses, found no
@@ -813,44 +799,6 @@ def with_loops(base: pg.Edges, loops: Sequence[Loop], p: BackendParams) -> pg.Ed
             pg.LOOP,
         )
     return edges
-
-
-def refined_loops(
-    scans: KeyframeScans, loops: Sequence[Loop], dist: np.ndarray, params: BackendParams
-) -> list[Loop]:
-    """The ``loops`` re-matched on ``scans`` at the loop-closed poses by the fine search
-    from their own match: keyframe ``i``'s cloud of ``loop_refine_half`` m of path on a
-    submap of the keyframes within ``loop_refine_submap`` m of ``j`` (none within twice
-    the cloud's reach of ``i``). A loop whose refined score is below ``min_score`` keeps
-    its match."""
-    p = params
-    x = scans.poses
-    search = Search(
-        p.fine_resolution, p.fine_sigma, p.fine_search, p.fine_search_yaw_deg, p.fine_yaw_step_deg
-    )
-    pad = int(math.ceil(p.fine_search / p.fine_resolution)) + 3
-    placed = PlacedScans(x, scans.points)
-    out: list[Loop] = []
-    for lp in loops:
-        near_j = np.abs(dist - dist[lp.j]) <= p.loop_refine_submap
-        # nor the scans next to the cloud's (they would hold the chain's relative pose)
-        near_i = np.abs(dist - dist[lp.i]) <= 2.0 * p.loop_refine_half
-        near = np.nonzero(near_j & ~near_i)[0].tolist()
-        nodes = [q for q in near if scans.points[q].shape[0] >= p.min_points]
-        cloud = path_cloud(
-            placed, dist, lp.i, p.loop_refine_half, p.fine_resolution, p.loop_refine_points
-        )
-        if not nodes or cloud.shape[0] < p.min_points:
-            out.append(lp)
-            continue
-        grid = build_grid(scans, p.fine_resolution, nodes, p.map_model)
-        field = field_of(grid, p.fine_sigma, pad)
-        pose, score, _, _ = correlate(field, search, se2.compose(x[lp.j], lp.z), cloud)
-        if score / cloud.shape[0] < p.min_score:
-            out.append(lp)
-            continue
-        out.append(Loop(lp.j, lp.i, se2.between(x[lp.j], pose), lp.cov))
-    return out
 
 
 @dataclass(frozen=True)

@@ -589,29 +589,6 @@ def test_good_gyro_graph_keeps_the_chain_heading_against_a_loop_cluster_yaw_erro
     assert _rmse(stiff_loops, truth) > 0.1
 
 
-@pytest.mark.parametrize("opposite", [False, True])
-def test_refined_loop_recovers_the_heading_a_short_query_cloud_missed(opposite: bool) -> None:
-    """A loop from detection 1 deg and 0.36 m off (as a 2 m query cloud's yaw on the
-    matrix's mixed world), re-matched on the loop-closed poses with 10 m of path: its
-    relative pose comes back to the truth, on a second pass either way."""
-    walls = _lattice()
-    first = _route([(25.0, 25.0), (85.0, 25.0)])
-    back = [(85.0, 25.5), (25.0, 25.5)] if opposite else [(25.0, 25.5), (85.0, 25.5)]
-    poses = np.concatenate([first, _route(back)])
-    scans = pm.KeyframeScans(poses, _noisy_scans(poses, walls, seed=6), np.zeros(2))
-    j = 30  # x = 55 m on the first pass
-    i = int(np.argmin(np.hypot(poses[60:, 0] - 55.3, poses[60:, 1] - 25.5))) + 60
-    true = se2.between(poses[j], poses[i])
-    cov = np.diag([0.2**2, 0.2**2, math.radians(0.5) ** 2])
-    detected = pl.Loop(j, i, true + np.array([0.3, -0.2, math.radians(1.0)]), cov)
-    p = dataclasses.replace(pl.BackendParams(), loop_refine_half=5.0)
-    (refined,) = pl.refined_loops(scans, [detected], po.travelled(poses), p)
-    assert (refined.i, refined.j) == (i, j)
-    assert abs(math.degrees(se2.wrap(refined.z[2] - true[2]))) < 0.2
-    assert np.hypot(*(refined.z[:2] - true[:2])) < 0.08
-    assert np.array_equal(refined.cov, cov)
-
-
 def test_opposite_pass_loops_shifted_along_the_road_do_not_stretch_the_graph() -> None:
     """A lap, the same lap driven the other way with loops to the first whose along-track
     offsets are all 0.2 m short (a beam sees the other face of a pole from the other
