@@ -557,6 +557,17 @@ def test_still_heading_noise_measures_the_gyro_random_walk_at_stops() -> None:
     assert pb.still_heading_noise(t_ns[:5500], poses[:5500], 60) is None
 
 
+def _annealed(
+    scans: pm.KeyframeScans, odometry: np.ndarray, loops: list[pl.Loop], p: pl.BackendParams
+) -> np.ndarray:
+    """The odometry chain with ``loops`` solved from the odometry, DCS annealed."""
+    edges = pl.with_loops(pl.sequential_edges(scans, p, odometry), loops, p)
+    x = odometry.copy()
+    for phi in (*p.dcs_anneal, p.dcs_phi):
+        x = pg.solve(x, edges, phi)
+    return x
+
+
 def test_good_gyro_graph_keeps_the_chain_heading_against_a_loop_cluster_yaw_error() -> None:
     """A lap, a second lap with one cluster of loops to the first whose yaws are 0.4-0.6
     deg off (a 2 m query cloud's yaw, as on the matrix's mixed world), then 400 m of new
@@ -574,18 +585,13 @@ def test_good_gyro_graph_keeps_the_chain_heading_against_a_loop_cluster_yaw_erro
         for a, e in zip(j, np.radians([0.6, 0.5, 0.4]), strict=True)
     ]
 
-    def solved(p: pl.BackendParams) -> np.ndarray:
-        edges = pl.with_loops(pl.sequential_edges(scans, p, odometry), loops, p)
-        x = odometry.copy()
-        for phi in (*p.dcs_anneal, p.dcs_phi):
-            x = pg.solve(x, edges, phi)
-        return x
-
     p = dataclasses.replace(pl.BackendParams(), **pl.GOOD_GYRO)  # type: ignore[arg-type]
-    x = solved(p)
+    x = _annealed(scans, odometry, loops, p)
     assert _rmse(x, truth) < 0.08
     assert np.hypot(*(x[-1, :2] - truth[-1, :2])) < 0.6
-    stiff_loops = solved(dataclasses.replace(p, loop_solve_sigma_yaw_deg=0.5))
+    stiff_loops = _annealed(
+        scans, odometry, loops, dataclasses.replace(p, loop_solve_sigma_yaw_deg=0.5)
+    )
     assert _rmse(stiff_loops, truth) > 0.1
 
 
@@ -595,8 +601,8 @@ def test_opposite_pass_loops_shifted_along_the_road_do_not_stretch_the_graph() -
     direction: mixed 100 Hz s3's opposite-pass loops are 0.19 m short on average), then
     400 m of new road, on a calibrated gyro chain. With ``loop_opposite_sigma_along`` at 1
     m the chain holds the along-track and the loops the rest; without it, they pull."""
-    out = [(0, 0), (200, 0), (200, 120), (0, 120), (0, 0)]
-    truth = np.concatenate([_route(out), _route(out[::-1]), _route([(0, 0), (0, -400)])])
+    out = [(0.0, 0.0), (200.0, 0.0), (200.0, 120.0), (0.0, 120.0), (0.0, 0.0)]
+    truth = np.concatenate([_route(out), _route(out[::-1]), _route([(0.0, 0.0), (0.0, -400.0)])])
     lap = 640
     odometry = _gyro_odometry(truth, 0.0, 6e-5, 0.1, seed=4)  # calibrated: no bias left
     scans = pm.KeyframeScans(odometry, [np.zeros((0, 2))] * truth.shape[0], np.zeros(2))
@@ -608,15 +614,10 @@ def test_opposite_pass_loops_shifted_along_the_road_do_not_stretch_the_graph() -
         loops.append(pl.Loop(j, i, z, cov))
     assert all(math.cos(lp.z[2]) < 0 for lp in loops)
 
-    def solved(p: pl.BackendParams) -> np.ndarray:
-        edges = pl.with_loops(pl.sequential_edges(scans, p, odometry), loops, p)
-        x = odometry.copy()
-        for phi in (*p.dcs_anneal, p.dcs_phi):
-            x = pg.solve(x, edges, phi)
-        return x
-
     p = dataclasses.replace(pl.BackendParams(), **pl.GOOD_GYRO)  # type: ignore[arg-type]
-    held = solved(dataclasses.replace(p, loop_opposite_sigma_along=1.0))
-    pulled = solved(dataclasses.replace(p, loop_opposite_sigma_along=0.0))
+    held = _annealed(scans, odometry, loops, dataclasses.replace(p, loop_opposite_sigma_along=1.0))
+    pulled = _annealed(
+        scans, odometry, loops, dataclasses.replace(p, loop_opposite_sigma_along=0.0)
+    )
     assert _rmse(held, truth) < 0.04  # 0.023 m (the chain alone: 0.029 m)
     assert _rmse(pulled, truth) > 0.06  # 0.080 m
