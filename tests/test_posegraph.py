@@ -562,10 +562,7 @@ def _annealed(
 ) -> np.ndarray:
     """The odometry chain with ``loops`` solved from the odometry, DCS annealed."""
     edges = pl.with_loops(pl.sequential_edges(scans, p, odometry), loops, p)
-    x = odometry.copy()
-    for phi in (*p.dcs_anneal, p.dcs_phi):
-        x = pg.solve(x, edges, phi)
-    return x
+    return pg.solve_annealed(odometry, edges, (*p.dcs_anneal, p.dcs_phi))
 
 
 def test_good_gyro_graph_keeps_the_chain_heading_against_a_loop_cluster_yaw_error() -> None:
