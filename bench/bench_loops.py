@@ -196,7 +196,8 @@ def line(r: dict[str, Any]) -> str:
         f"{r['filter'][0]:5.2f}/{r['filter'][1]:5.2f}  loops {r['loops'][0]:5.2f}/"
         f"{r['loops'][1]:5.2f}  ratio {r['loops'][0] / r['dr'][0]:.3f}  kept {s['accepted']:>3} "
         f"of {s['matched']:>4} (weak {s['rejected_weak']}, amb {s['rejected_ambiguous']}, "
-        f"mah {s['rejected_mahalanobis']}, inc {s['rejected_inconsistent']})  "
+        f"mah {s['rejected_mahalanobis']}, odo {s['rejected_odometry']}, "
+        f"inc {s['rejected_inconsistent']})  "
         f"err max {err} >0.5m {r['false_0_5m']} yaw p90/max {yaw}  {r['seconds']:.1f} s{cal}"
     )
 

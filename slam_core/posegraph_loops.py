@@ -25,7 +25,10 @@ keyframes (``keyframes``: every ``keyframe_distance`` m, ``keyframe_yaw`` rad or
    the score (``min_score`` of the points), the ambiguity (the best coarse peak outside
    ``exclusion`` of the best must be below ``max_second`` of it: two look-alike
    intersections inside the window, or a street without features along it, fail), and a
-   Mahalanobis gate of the correction against the graph's own prediction; then the loops
+   Mahalanobis gate of the correction against the graph's own prediction (and, for a
+   loop between passes in opposite directions, which may match the wrong one of a row of
+   look-alike objects a few metres along the road, against the calibrated odometry's
+   when the gyro is good: ``odometry_disagrees``); then the loops
    that pass must be pairwise consistent (Pairwise Consistent Measurement set
    maximisation, Mangelson et al. 2018: the cycle of two loops and the chain between
    their ends must close within its covariance): the largest consistent set is kept, and
@@ -74,6 +77,7 @@ from slam_core.posegraph_match import (
 from slam_core.posegraph_odometry import calibrated_odometry, odometry_calibration, travelled
 
 CHI2_3DOF_999 = 16.27  # 99.9 % quantile of chi2 with 3 degrees of freedom
+CHI2_2DOF_999 = 13.82  # ... with 2
 
 
 @dataclass(frozen=True)
@@ -180,6 +184,15 @@ class BackendParams:
     # along the road (0.13-0.19 m on the matrix's mixed and suburb 100 Hz s3): its
     # along-track variance in the graph grows by this std squared (m; 0: off)
     loop_opposite_sigma_along: float = 0.0
+    # ... and may match the wrong one of a row of look-alike objects a few metres along
+    # (3-5 m on the matrix and held-out drives, always along the road, second peaks
+    # 0.66-0.80: as ambiguous as true opposite-pass matches). With a good gyro, the
+    # odometry calibrated at the end (after the bias check) knows a loop's relative pose
+    # far better than the filter: off by at most 0.03 m per sqrt(m) of path on the true
+    # loops of 8 cells, the false ones by 0.08-0.12. So a kept opposite-pass loop must
+    # agree with it within a random walk of this many m^2 per metre of path (chi2, 2
+    # dof), or it is dropped and the graph solved again (0: off)
+    loop_opposite_odo_q_xy: float = 0.0
     # --- optimisation ------------------------------------------------------------------
     dcs_phi: float = 5.0
     dcs_anneal: tuple[float, ...] = (1e4, 1e3, 1e2)
@@ -256,6 +269,7 @@ GOOD_GYRO: dict[str, object] = {
     "anchor": False,
     "loop_solve_sigma_yaw_deg": 1.0,
     "loop_opposite_sigma_along": 1.0,
+    "loop_opposite_odo_q_xy": 0.015**2,
 }
 
 
@@ -460,6 +474,7 @@ class LoopStats:
     weak: int = 0
     ambiguous: int = 0
     mahalanobis: int = 0
+    odometry: int = 0
     inconsistent: int = 0
     accepted: int = 0
     rounds: list[int] = field(default_factory=list)
@@ -472,6 +487,7 @@ class LoopStats:
             "rejected_weak": self.weak,
             "rejected_ambiguous": self.ambiguous,
             "rejected_mahalanobis": self.mahalanobis,
+            "rejected_odometry": self.odometry,
             "rejected_inconsistent": self.inconsistent,
             "accepted": self.accepted,
             "accepted_per_round": list(self.rounds),
@@ -576,6 +592,21 @@ def verify_match(
     if float(e @ np.linalg.solve(cov, e)) > p.mahalanobis:
         return "mahalanobis"
     return None
+
+
+def odometry_disagrees(
+    loop: Loop, odometry: np.ndarray, dist: np.ndarray, params: BackendParams
+) -> bool:
+    """Whether ``loop``, between passes in opposite directions, moves its keyframes off
+    the calibrated ``odometry``'s (K, 3) relative pose by more than a random walk of
+    ``loop_opposite_odo_q_xy`` over the path between them allows (plus the loop's own
+    ``loop_sigma_xy``); always False for a same-direction loop or with the gate off."""
+    p = params
+    if p.loop_opposite_odo_q_xy <= 0 or math.cos(loop.z[2]) >= 0:
+        return False
+    e = loop.z[:2] - se2.between(odometry[loop.j], odometry[loop.i])[:2]
+    var = p.loop_opposite_odo_q_xy * float(dist[loop.i] - dist[loop.j]) + p.loop_sigma_xy**2
+    return float(e @ e) / var > CHI2_2DOF_999
 
 
 def pairwise_consistency(
@@ -713,7 +744,6 @@ def optimise_keyframes(
         stats.rounds.append(int(keep[len(candidates) - len(new) :].sum()))
         edges = with_loops(base, loops, p)
         x = _solve_annealed(x, edges, p)
-    stats.accepted = len(loops)
     if p.recalibrate and raw_odometry is not None and t_s is not None and loops:
         # the calibration fitted to the loop-closed keyframes, its chain re-solved (more
         # rounds of detection after it, or afresh from the filter's poses, found no
@@ -743,6 +773,18 @@ def optimise_keyframes(
             base = sequential_edges(scans.at(x), p, odometry)
             edges = with_loops(base, loops, p)
             x = _solve_annealed(x, edges, p)
+    if p.loop_opposite_odo_q_xy > 0 and odometry is not None and calibration is not None:
+        # opposite-pass loops checked against the odometry as finally calibrated, not as
+        # fitted to the filter (whose bias is wrong where the check replaced it: gating on
+        # that one rejected true loops on the matrix's s2 drives); what the check drops
+        # had a say in the rounds and in the bias check, the re-solve has the rest
+        fit = [lp for lp in loops if not odometry_disagrees(lp, odometry, dist, p)]
+        stats.odometry = len(loops) - len(fit)
+        if fit and len(fit) < len(loops):
+            edges = with_loops(base, fit, p)
+            x = _solve_annealed(x, edges, p)
+        loops = fit
+    stats.accepted = len(loops)
     if calibration is not None and not loops:
         # no loop was solved: the calibrated chain alone
         edges = base

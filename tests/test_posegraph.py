@@ -618,3 +618,29 @@ def test_opposite_pass_loops_shifted_along_the_road_do_not_stretch_the_graph() -
     )
     assert _rmse(held, truth) < 0.04  # 0.023 m (the chain alone: 0.029 m)
     assert _rmse(pulled, truth) > 0.06  # 0.080 m
+
+
+def test_opposite_pass_loop_to_the_next_parked_car_disagrees_with_the_odometry() -> None:
+    """Out along 1.8 km of streets and back the other way on a calibrated gyro's odometry
+    (a fibre-optic gyro's angle random walk, no bias left). Opposite-pass loops at the
+    true relative pose agree with it at every pair, up to 3.6 km of path apart; the same
+    loops 4.5 m along the road (the next car of a parked row, as the held-out mixed s4
+    drive's false pair) disagree; a same-direction loop is not this gate's to judge."""
+    out = [(0.0, 0.0), (600.0, 0.0), (600.0, 600.0), (0.0, 600.0)]
+    truth = np.concatenate([_route(out), _route(out[::-1])])
+    n = truth.shape[0] // 2
+    odometry = _gyro_odometry(truth, 0.0, 6e-5, 0.1, seed=5)
+    dist = pl.travelled(truth)
+    p = dataclasses.replace(pl.BackendParams(), **pl.GOOD_GYRO)  # type: ignore[arg-type]
+    cov = np.diag([0.2**2, 0.2**2, math.radians(0.5) ** 2])
+    along = np.array([4.5, 0.0, 0.0])
+    for j in range(10, n - 10, 50):
+        i = n + int(np.argmin(np.hypot(*(truth[n:, :2] - truth[j, :2]).T)))
+        true = pl.Loop(j, i, se2.between(truth[j], truth[i]), cov)
+        assert math.cos(true.z[2]) < 0
+        assert not pl.odometry_disagrees(true, odometry, dist, p)
+        assert pl.odometry_disagrees(pl.Loop(j, i, true.z + along, cov), odometry, dist, p)
+    same = pl.Loop(10, 2 * n - 10, np.array([4.5, 0.0, 0.0]), cov)  # not opposite: not judged
+    assert not pl.odometry_disagrees(same, odometry, dist, p)
+    off = dataclasses.replace(p, loop_opposite_odo_q_xy=0.0)
+    assert not pl.odometry_disagrees(pl.Loop(10, n, along, cov), odometry, dist, off)
