@@ -8,11 +8,12 @@ seconds instead of the whole run's minute:
     .venv/bin/python bench/bench_loops.py backend --json-out F   # loop closure on each
     .venv/bin/python bench/bench_loops.py backend --bp fine_search=1.2 --bp map_model.free_stop=0
 
-``--bp key=JSON`` overrides a ``BackendParams`` field (``map_model.X`` one of its
-``MapModel``). Cells: ``--worlds``, ``--hz``, ``--seeds`` as bench_slam.py accuracy, on its
-cached drives (``--cache``; a missing drive is generated). Each row: the filter's, the back
-end's and dead reckoning's ATE (aligned and raw, m, every scan), the loops' counts, and the
-kept loops' error against the truth (the true relative pose of their keyframes).
+``--bp key=JSON`` overrides a ``BackendParams`` field (``map_model.X``, ``lidar.X`` or
+``bias.X`` a field of that nested one). Cells: ``--worlds``, ``--hz``, ``--seeds`` as
+bench_slam.py accuracy, on its cached drives (``--cache``; a missing drive is generated).
+Each row: the filter's, the back end's and dead reckoning's ATE (aligned and raw, m, every
+scan), the loops' counts, and the kept loops' error against the truth (the true relative
+pose of their keyframes).
 """
 
 from __future__ import annotations
@@ -90,7 +91,7 @@ def with_overrides(bp: BackendParams, items: list[str]) -> BackendParams:
     for item in items:
         key, _, value = item.partition("=")
         v = json.loads(value)
-        if key.startswith(("map_model.", "lidar.")):  # a nested dataclass's field
+        if key.startswith(("map_model.", "lidar.", "bias.")):  # a nested dataclass's field
             part, _, sub = key.partition(".")
             value = tuple(v) if isinstance(v, list) else v
             nested = dataclasses.replace(getattr(bp, part), **{sub: value})
