@@ -37,6 +37,10 @@ from slam_core.posegraph_odometry import calibrated_odometry
 CHI2_1DOF_999 = 10.83
 SECOND_NS = 1_000_000_000
 DEG_H = math.radians(1.0) / 3600.0  # rad/s per deg/h
+# Whole seconds standing still needed to measure the gyro: as many as the profile needs to
+# call it good, so every log that gets the good-gyro settings gets its bias checked (at 10,
+# a drive whose stops added up to 8 s kept a fit 18 deg/h off: bench/RESULTS.md, session 11)
+MIN_STILL_S = 5
 
 
 @dataclass(frozen=True)
@@ -51,7 +55,7 @@ class BiasCheckParams:
     windows: int = 4  # the search moves on while its minimum is on the window's edge
     threshold: float = CHI2_1DOF_999
     yaw_frac: float = 0.001
-    min_still_s: int = 10
+    min_still_s: int = MIN_STILL_S
 
 
 @dataclass(frozen=True)

@@ -23,6 +23,7 @@ import numpy as np
 from slam_core.config import RunParams
 from slam_core.io.dataset import Dataset
 from slam_core.motion import odometry_of
+from slam_core.posegraph_bias import MIN_STILL_S
 from slam_core.trajectory import Trajectory
 
 
@@ -77,8 +78,6 @@ CAR_GOOD_GYRO: dict[str, Any] = {
 # Heading drift while standing still (deg/h) up to which the gyro counts as good: a
 # fibre-optic gyro drifts 0.1-10 deg/h, a MEMS one hundreds; the matrix covers 5-20.
 GOOD_GYRO_MAX_DRIFT_DEG_H = 30.0
-# Seconds standing still needed to measure the drift.
-GYRO_MIN_STILL_S = 5
 
 # A vehicle whose 90th-percentile moving speed is below this is a walking-speed robot.
 INDOOR_MAX_SPEED_MPS = 3.0
@@ -146,7 +145,7 @@ def log_facts(inputs: LogInputs) -> LogFacts:
     else:
         speed = np.zeros(0)
         turn = np.zeros(0)
-    drift = float(np.rad2deg(np.median(turn)) * 3600.0) if turn.size >= GYRO_MIN_STILL_S else None
+    drift = float(np.rad2deg(np.median(turn)) * 3600.0) if turn.size >= MIN_STILL_S else None
     moving = speed[speed > 0.05]
     speed_p90 = float(np.percentile(moving, 90)) if moving.size else 0.0
     at_scans = odo.interpolate(t)[:, :2] if t.shape[0] > 1 else np.zeros((0, 2))

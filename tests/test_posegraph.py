@@ -557,6 +557,20 @@ def test_still_heading_noise_measures_the_gyro_random_walk_at_stops() -> None:
     assert pb.still_heading_noise(t_ns[:5500], poses[:5500], 60) is None
 
 
+def test_still_heading_noise_needs_no_more_still_seconds_than_the_good_gyro_profile() -> None:
+    # two stops, 6 whole still seconds (as on the independent simulator's drives): the profile calls
+    # the gyro good from them, so the bias check must get its noise from them too
+    rng = np.random.default_rng(6)
+    dt, noise = 0.01, 2e-5
+    t_ns = (np.arange(12000) * dt * 1e9).astype(np.int64)  # 120 s
+    still = ((t_ns > 30e9) & (t_ns < 33.5e9)) | ((t_ns > 80e9) & (t_ns < 83.5e9))
+    yaw = np.cumsum(10.0 * DEG_H * dt + rng.normal(0.0, noise * math.sqrt(dt), t_ns.shape[0]))
+    x = np.cumsum(np.where(still, 0.0, 10.0 * dt))
+    poses = np.column_stack([x, np.zeros_like(x), yaw])
+    got = pb.still_heading_noise(t_ns, poses, pb.BiasCheckParams().min_still_s)
+    assert got is not None and 0.3 < got / noise < 2.0
+
+
 def _annealed(
     scans: pm.KeyframeScans, odometry: np.ndarray, loops: list[pl.Loop], p: pl.BackendParams
 ) -> np.ndarray:
