@@ -21,6 +21,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -40,40 +41,47 @@ def slam_binary() -> str:
     return found
 
 
-def drive_key(
-    world: str,
-    hz: float,
-    seed: int,
-    duration: float,
-    speed: float,
-    wheel_error_pct: float,
-    gyro_bias_deg_h: float,
-) -> str:
-    return (
-        f"{world}_hz{hz:g}_s{seed}_d{duration:g}_v{speed:g}"
-        f"_w{wheel_error_pct:g}_g{gyro_bias_deg_h:g}"
-    )
+@dataclass(frozen=True)
+class Drive:
+    """One cell's drive: the simulator's arguments."""
+
+    world: str
+    hz: float
+    seed: int
+    duration: float
+    speed: float
+    wheel_error_pct: float
+    gyro_bias_deg_h: float
+    stops: bool = True
+
+    @property
+    def key(self) -> str:
+        return (
+            f"{self.world}_hz{self.hz:g}_s{self.seed}_d{self.duration:g}_v{self.speed:g}"
+            f"_w{self.wheel_error_pct:g}_g{self.gyro_bias_deg_h:g}"
+            + ("" if self.stops else "_nostop")
+        )
 
 
-def ensure_drive(
-    cache: Path,
-    world: str,
-    hz: float,
-    seed: int,
-    duration: float,
-    speed: float,
-    wheel_error_pct: float,
-    gyro_bias_deg_h: float,
-) -> tuple[Path, float | None]:
+def ensure_drive(cache: Path, d: Drive) -> tuple[Path, float | None]:
     """The cached drive folder and its generation time (None when it was cached)."""
-    key = drive_key(world, hz, seed, duration, speed, wheel_error_pct, gyro_bias_deg_h)
-    final = cache / key
+    final = cache / d.key
     if (final / "indie.json").is_file():
         return final, None
-    tmp = cache / f".{key}.partial"
+    tmp = cache / f".{d.key}.partial"
     shutil.rmtree(tmp, ignore_errors=True)
     started = time.perf_counter()
-    indie_sim.simulate(tmp, world, duration, hz, speed, wheel_error_pct, gyro_bias_deg_h, seed)
+    indie_sim.simulate(
+        tmp,
+        d.world,
+        d.duration,
+        d.hz,
+        d.speed,
+        d.wheel_error_pct,
+        d.gyro_bias_deg_h,
+        d.seed,
+        stops=d.stops,
+    )
     shutil.rmtree(final, ignore_errors=True)
     tmp.rename(final)  # complete drives only
     return final, time.perf_counter() - started
@@ -169,6 +177,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--gyro-bias-deg-h", type=float, default=10.0)
     ap.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "indie_cache")
     ap.add_argument("--out", type=Path, default=Path(tempfile.gettempdir()) / "indie_runs")
+    ap.add_argument("--no-stops", action="store_true", help="drives that never stand still")
     ap.add_argument("--fast", action="store_true", help="no frames, no video (saves time)")
     ap.add_argument("--json-out", type=Path)
     a = ap.parse_args(argv)
@@ -179,8 +188,7 @@ def main(argv: list[str] | None = None) -> int:
     for world in a.worlds:
         for hz in a.hz:
             for seed in a.seeds:
-                drive, gen = ensure_drive(
-                    a.cache,
+                cell = Drive(
                     world,
                     hz,
                     seed,
@@ -188,7 +196,9 @@ def main(argv: list[str] | None = None) -> int:
                     a.speed,
                     a.wheel_error_pct,
                     a.gyro_bias_deg_h,
+                    not a.no_stops,
                 )
+                drive, gen = ensure_drive(a.cache, cell)
                 key = drive.name
                 row = {
                     "world": world,

@@ -513,15 +513,20 @@ class Motion:
     stops: list[tuple[float, float]]  # (arc length, dwell s)
 
 
-def drive(path: Path2D, speed: float, duration: float, rng: np.random.Generator) -> Motion:
-    """Speed profile (curvature limit, a few stops, bounded acceleration and braking),
-    time from the arc-length grid, then the motion at 1 kHz."""
+def drive(
+    path: Path2D, speed: float, duration: float, rng: np.random.Generator, stops: bool = True
+) -> Motion:
+    """Speed profile (curvature limit, a few stops unless ``stops`` is False, bounded
+    acceleration and braking), time from the arc-length grid, then the motion at 1 kHz."""
     vmax = np.minimum(speed, np.sqrt(A_LAT / np.maximum(path.kappa, 1e-6)))
     # stops at a few junctions within the part of the route the drive will cover
     reach = speed * duration * 0.6
     cand = path.junction_s[(path.junction_s > 200.0) & (path.junction_s < reach)]
     n_stop = min(len(cand), int(rng.integers(3, 6)))
     stop_s = np.sort(rng.choice(cand, n_stop, replace=False)) if n_stop else np.zeros(0)
+    dwell = rng.uniform(2.0, 5.0, len(stop_s))
+    if not stops:  # the same draws, so the rest of the drive is the same
+        stop_s, dwell = stop_s[:0], dwell[:0]
     stop_idx = np.clip(np.round(stop_s / DS).astype(int), 0, len(path.s) - 1)
     vmax[stop_idx] = 0.0
     v = vmax.copy()
@@ -532,7 +537,6 @@ def drive(path: Path2D, speed: float, duration: float, rng: np.random.Generator)
         v[i] = min(v[i], math.sqrt(v[i + 1] ** 2 + 2 * A_DEC * DS))
     dt = 2 * DS / np.maximum(v[:-1] + v[1:], 1e-6)  # constant acceleration per step
     t_of_s = np.r_[0.0, np.cumsum(dt)]
-    dwell = rng.uniform(2.0, 5.0, len(stop_idx))
     # insert each dwell as a repeated arc length at two times
     s_ext, t_ext = path.s.copy(), t_of_s.copy()
     for idx, wait in sorted(zip(stop_idx.tolist(), dwell.tolist(), strict=True), reverse=True):
@@ -720,6 +724,7 @@ def simulate(
     gyro_bias_deg_h: float = 10.0,
     seed: int = 0,
     param_dir: Path = PARAM_DIR,
+    stops: bool = True,
 ) -> dict[str, object]:
     """Write one drive to ``out`` (a dataset folder) and return its ``indie.json`` record."""
     started = time.perf_counter()
@@ -737,7 +742,7 @@ def simulate(
     else:
         raise ValueError(f"unknown world {world!r}")
     path = join_route(net, seq, rr)
-    mot = drive(path, speed, duration, rr)
+    mot = drive(path, speed, duration, rr, stops)
 
     def at(t: np.ndarray, v: np.ndarray) -> np.ndarray:
         return np.interp(t, mot.t, v)
@@ -850,6 +855,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--wheel-error-pct", type=float, default=0.3)
     ap.add_argument("--gyro-bias-deg-h", type=float, default=10.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-stops", action="store_true", help="the car never stands still")
     a = ap.parse_args(argv)
     rec = simulate(
         a.out,
@@ -860,6 +866,7 @@ def main(argv: list[str] | None = None) -> int:
         a.wheel_error_pct,
         a.gyro_bias_deg_h,
         a.seed,
+        stops=not a.no_stops,
     )
     print(json.dumps({k: rec[k] for k in ("rows", "lidar_return_share", "seconds")}))
     print(f"route {rec['true']['route_length_m']:.0f} m, written to {a.out}", file=sys.stderr)  # type: ignore[index]

@@ -53,6 +53,15 @@ def backend_params(params: RunParams) -> BackendParams:
     return BackendParams.for_resolution(params.resolution, **overrides)
 
 
+def gyro_noise(
+    engine: SlamEngine, t_ns: np.ndarray, odometry: np.ndarray, bp: BackendParams
+) -> float | None:
+    """The gyro's angle random walk for the bias check (rad/sqrt(s)): measured where the
+    vehicle stood still, else (a drive without stops) on the gyro's own samples."""
+    still = still_heading_noise(t_ns, odometry, bp.bias.min_still_s)
+    return engine.inputs.gyro_noise if still is None else still
+
+
 @dataclass
 class Correction:
     """What the back end made of a finished engine: the keyframes ``key`` (K,) (scan
@@ -94,9 +103,7 @@ def correct(engine: SlamEngine, params: RunParams, bp: BackendParams | None = No
         bp,
         odometry[key],
         trajectory.t_ns[key].astype(np.float64) * 1e-9,
-        still_heading_noise(trajectory.t_ns, odometry, bp.bias.min_still_s)
-        if bp.bias_check
-        else None,
+        gyro_noise(engine, trajectory.t_ns, odometry, bp) if bp.bias_check else None,
     )
     solved = time.perf_counter()
     corrected = carry(poses, key, graph.poses)

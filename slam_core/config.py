@@ -34,7 +34,8 @@ class RunParams(BaseModel):
         "auto",
         description=(
             "Settings for the kind of log: 'car' (these defaults; with a gyro that holds its "
-            "heading standing still, at most 30 deg/h, also free_stop 0.4, "
+            "heading standing still, at most 30 deg/h (a drive without stops: gyro noise "
+            "at most 0.25 deg/sqrt(h)), also free_stop 0.4, "
             "noise_xy_per_sqrt_m 0.0212 instead of noise_xy_frac, heading_sigma_deg 0.2, "
             "loop_closure on) or "
             "'indoor' (a laser log at walking speed: 5 cm cells, every scan, wide yaw "

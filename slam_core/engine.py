@@ -87,6 +87,8 @@ class SlamInputs:
     beam_angles: (B,) float64 beam angles in the lidar frame (rad, from x towards y).
     lidar_extrinsic: pose of the lidar in the vehicle frame (``p_v = R p_l + T``).
     odometry: dead-reckoned vehicle trajectory (any source), interpolated at scan stamps.
+    gyro_noise: the angle random walk (rad/sqrt(s)) of the gyro in that odometry, measured
+    on its own samples (``motion.gyro_white_noise``), None when unknown.
     """
 
     scan_t: np.ndarray
@@ -95,6 +97,7 @@ class SlamInputs:
     lidar_extrinsic: Extrinsic
     odometry: Trajectory
     meta: dict[str, Any] = field(default_factory=dict)
+    gyro_noise: float | None = None
 
     def __post_init__(self) -> None:
         if self.scan_t.ndim != 1 or self.ranges.ndim != 2:

@@ -133,3 +133,48 @@ def odometry_of(dataset: MotionInput) -> Trajectory:
         cal.encoder,
         cal.vehicle_to_fog,
     )
+
+
+# A gyro sample counts for its noise where the vehicle turns slower than this (rad/s,
+# averaged over ~0.1 s): there a jitter of the stamps moves the increments by rate x
+# jitter, far below a fibre-optic gyro's noise.
+STRAIGHT_RATE = 0.01
+# Samples needed to measure the noise (about 10 s at 1 kHz, 100 s at 100 Hz).
+NOISE_MIN_SAMPLES = 10_000
+
+
+def gyro_white_noise(
+    fog_t: np.ndarray, fog_delta: np.ndarray, fog: Extrinsic | None = None
+) -> float | None:
+    """The gyro's angle random walk (rad/sqrt(s)) from its own increments, moving or not.
+
+    The second difference of consecutive yaw increments cancels the vehicle's turning (its
+    rate hardly changes over three samples) and the bias, and leaves the white noise at 6
+    times its variance; measured on the straight stretches, with a robust spread (median
+    absolute value) so that bumps and dropped samples do not inflate it. A drive that never
+    stands still still has this (the drift standing still needs stops). None with fewer
+    than ``NOISE_MIN_SAMPLES`` such samples.
+    """
+    if fog_t.shape[0] < 3 or fog_delta.shape != (fog_t.shape[0], 3):
+        return None
+    step = float(np.median(np.diff(fog_t))) * 1e-9
+    if step <= 0:
+        return None
+    rotation = np.eye(3) if fog is None else fog.rotation
+    d_yaw = fog_delta @ rotation[2]
+    window = max(1, int(round(0.1 / step)))
+    rate = np.convolve(d_yaw, np.ones(window) / (window * step), mode="same")
+    second = np.diff(d_yaw, 2)
+    straight = np.abs(rate[1:-1]) < STRAIGHT_RATE
+    if int(straight.sum()) < NOISE_MIN_SAMPLES:
+        return None
+    sigma = 1.4826 * float(np.median(np.abs(second[straight]))) / np.sqrt(6.0)
+    return sigma / np.sqrt(step)
+
+
+def gyro_noise_of(dataset: MotionInput) -> float | None:
+    """The angle random walk of the gyro the dataset's odometry integrates (rad/sqrt(s));
+    None for a log that stores its own odometry or has no gyro samples."""
+    if dataset.odometry is not None:
+        return None
+    return gyro_white_noise(dataset.fog_t, dataset.fog_delta, dataset.calibration.vehicle_to_fog)

@@ -22,7 +22,7 @@ from slam_core.engine import SlamEngine, SlamInputs
 from slam_core.errors import SlamError
 from slam_core.frames import VideoStream
 from slam_core.io.dataset import Dataset, open_dataset
-from slam_core.motion import odometry_of
+from slam_core.motion import gyro_noise_of, odometry_of
 from slam_core.products import finish_run, frames_ahead, new_texture_builder, run_with_frames
 from slam_core.profiles import resolve as resolve_profile
 from slam_core.result import RunResult
@@ -46,6 +46,7 @@ def prepare_inputs(
         lidar_extrinsic=dataset.calibration.vehicle_to_lidar,
         odometry=odo,
         meta={"root": str(dataset.root)},
+        gyro_noise=gyro_noise_of(dataset),
     )
 
 

@@ -15,6 +15,7 @@ with the defaults.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from typing import Any, Protocol
 
@@ -22,7 +23,7 @@ import numpy as np
 
 from slam_core.config import RunParams
 from slam_core.io.dataset import Dataset
-from slam_core.motion import odometry_of
+from slam_core.motion import gyro_noise_of, odometry_of
 from slam_core.posegraph_bias import MIN_STILL_S
 from slam_core.trajectory import Trajectory
 
@@ -36,6 +37,8 @@ class LogInputs(Protocol):
     def ranges(self) -> np.ndarray: ...
     @property
     def odometry(self) -> Trajectory: ...
+    @property
+    def gyro_noise(self) -> float | None: ...
     def beam_directions(self) -> np.ndarray: ...
 
 
@@ -78,6 +81,11 @@ CAR_GOOD_GYRO: dict[str, Any] = {
 # Heading drift while standing still (deg/h) up to which the gyro counts as good: a
 # fibre-optic gyro drifts 0.1-10 deg/h, a MEMS one hundreds; the matrix covers 5-20.
 GOOD_GYRO_MAX_DRIFT_DEG_H = 30.0
+# Without stops to measure the drift, the gyro's white noise (angle random walk, deg/sqrt(h))
+# up to which it counts as good: fibre-optic gyros 0.01-0.1 (KVH DSP-1760 0.012, DSP-3000
+# 0.067), the project's generator 0.22, MEMS rate gyros 0.3 and more.
+GOOD_GYRO_MAX_NOISE_DEG_SQRT_H = 0.25
+DEG_SQRT_H = math.radians(1.0) / 60.0  # rad/sqrt(s) per deg/sqrt(h)
 
 # A vehicle whose 90th-percentile moving speed is below this is a walking-speed robot.
 INDOOR_MAX_SPEED_MPS = 3.0
@@ -99,6 +107,8 @@ class LogFacts:
     # median heading change over the whole seconds the vehicle stood still (deg/h; the
     # gyro's drift, as the odometry integrates it), None with too few still seconds
     still_heading_drift_deg_h: float | None = None
+    # the gyro's angle random walk from its own samples, moving or not (deg/sqrt(h))
+    gyro_noise_deg_sqrt_h: float | None = None
 
 
 @dataclass(frozen=True)
@@ -158,6 +168,7 @@ def log_facts(inputs: LogInputs) -> LogFacts:
         speed_p90_mps=speed_p90,
         travel_per_scan_m=travel,
         still_heading_drift_deg_h=drift,
+        gyro_noise_deg_sqrt_h=None if inputs.gyro_noise is None else inputs.gyro_noise / DEG_SQRT_H,
     )
 
 
@@ -178,16 +189,17 @@ def choose_profile(facts: LogFacts) -> tuple[str, tuple[str, ...]]:
 
 
 def good_gyro(facts: dict[str, Any] | LogFacts | None) -> bool:
-    """The log's gyro held its heading while the vehicle stood still (measured, so False
-    when the facts do not say)."""
+    """The log's gyro held its heading while the vehicle stood still; for a log that never
+    stands still, its white noise is that of a fibre-optic gyro (measured, so False when
+    the facts do not say)."""
     if facts is None:
         return False
-    drift = (
-        facts.still_heading_drift_deg_h
-        if isinstance(facts, LogFacts)
-        else facts.get("still_heading_drift_deg_h")
-    )
-    return drift is not None and float(drift) <= GOOD_GYRO_MAX_DRIFT_DEG_H
+    got = asdict(facts) if isinstance(facts, LogFacts) else facts
+    drift = got.get("still_heading_drift_deg_h")
+    if drift is not None:
+        return float(drift) <= GOOD_GYRO_MAX_DRIFT_DEG_H
+    noise = got.get("gyro_noise_deg_sqrt_h")
+    return noise is not None and float(noise) <= GOOD_GYRO_MAX_NOISE_DEG_SQRT_H
 
 
 def profile_fields(name: str, facts: dict[str, Any] | LogFacts | None) -> dict[str, Any]:
@@ -224,12 +236,16 @@ def resolve(params: RunParams, inputs: LogInputs) -> tuple[RunParams, ProfileCho
         name, reasons = params.profile, ("set by the user",)
     effective, applied = apply_profile(params, name, facts)
     if name == "car":
-        drift = facts.still_heading_drift_deg_h
+        drift, noise = facts.still_heading_drift_deg_h, facts.gyro_noise_deg_sqrt_h
+        measured = "heading drift standing still " + (
+            f"{drift:.1f} deg/h"
+            if drift is not None
+            else "not measured"
+            + ("" if noise is None else f"; gyro noise {noise:.3f} deg/sqrt(h) while moving")
+        )
         reasons = (
             *reasons,
-            "heading drift standing still "
-            + ("not measured" if drift is None else f"{drift:.1f} deg/h")
-            + (": a good gyro" if good_gyro(facts) else ": no gyro heading prior"),
+            measured + (": a good gyro" if good_gyro(facts) else ": no gyro heading prior"),
         )
     return effective, ProfileChoice(name, reasons, facts, applied)
 
@@ -243,6 +259,7 @@ class _DatasetView:
     odometry: Trajectory
     angles: np.ndarray
     rotation: np.ndarray
+    gyro_noise: float | None
 
     def beam_directions(self) -> np.ndarray:
         d = np.stack([np.cos(self.angles), np.sin(self.angles), np.zeros_like(self.angles)], 1)
@@ -257,5 +274,6 @@ def dataset_profile(dataset: Dataset, odometry: Trajectory | None = None) -> Pro
         odometry_of(dataset) if odometry is None else odometry,
         np.asarray(dataset.beam_angles(), dtype=np.float64),
         np.asarray(dataset.calibration.vehicle_to_lidar.rotation, dtype=np.float64),
+        gyro_noise_of(dataset),
     )
     return resolve(RunParams(), view)[1]

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -9,6 +10,7 @@ from slam_core.calibration import EncoderParams, Extrinsic
 from slam_core.io.dataset import open_dataset
 from slam_core.motion import (
     dead_reckon,
+    gyro_white_noise,
     gyro_yaw_increments,
     integrate,
     odometry_of,
@@ -89,3 +91,21 @@ def test_interpolation_at_other_stamps() -> None:
     )
     got = traj.interpolate(np.array([5, 15, 25, -5], dtype=np.int64) + 10**18)
     assert np.allclose(got, [[0.5, 1, 1.5], [1.5, 3, 5], [2, 4, 7], [0, 0, 0]])
+
+
+def test_gyro_white_noise_is_measured_while_driving() -> None:
+    """The angle random walk from the increments alone: turns, a bias and jittered stamps
+    (rate x jitter) do not enter it; too few samples give None."""
+    rng = np.random.default_rng(3)
+    dt, arw = 1e-3, math.radians(0.07) / 60.0  # 1 kHz, 0.07 deg/sqrt(h)
+    n = 120_000
+    t_true = np.arange(n) * dt
+    t_ns = np.round((t_true + rng.normal(0.0, 5e-6, n)) * 1e9).astype(np.int64)
+    # straight, then a turn at 0.3 rad/s every 20 s
+    rate = np.where((t_true % 20.0) > 15.0, 0.3 * np.sin(np.pi * (t_true % 20.0 - 15.0) / 5.0), 0.0)
+    yaw = np.cumsum(rate * dt)
+    d_yaw = np.diff(np.r_[0.0, yaw]) + 1e-4 * dt + rng.normal(0.0, arw * math.sqrt(dt), n)
+    delta = np.column_stack([np.zeros(n), np.zeros(n), d_yaw])
+    got = gyro_white_noise(np.sort(t_ns), delta)
+    assert got is not None and abs(got / arw - 1.0) < 0.1
+    assert gyro_white_noise(t_ns[:5000], delta[:5000]) is None

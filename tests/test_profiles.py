@@ -3,7 +3,9 @@ walking speed the indoor ones, explicit options always win, and resolving is ide
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import math
 from pathlib import Path
 
 import pytest
@@ -72,6 +74,35 @@ def test_a_car_with_a_good_gyro_gets_the_heading_prior(
     assert {k: effective[k] for k in CAR_GOOD_GYRO} == {
         k: getattr(params, k) for k in CAR_GOOD_GYRO
     }
+
+
+@pytest.mark.parametrize(("noise_deg_sqrt_h", "good"), [(0.07, True), (1.0, False)])
+def test_a_car_that_never_stops_is_judged_by_its_gyro_noise(
+    tmp_path: Path, noise_deg_sqrt_h: float, good: bool
+) -> None:
+    """No still seconds, so no drift to measure: the gyro's white noise, measured on its
+    own samples while driving, tells a fibre-optic gyro from a MEMS one (on the
+    independent simulator's drives without stops the car profile without the heading
+    prior was 6.8 times worse than dead reckoning: bench/RESULTS.md, session 11)."""
+    drive = tmp_path / "drive"
+    per_sample = math.radians(noise_deg_sqrt_h) / 60.0 * math.sqrt(1e-3)  # at 1 kHz
+    config = dataclasses.replace(
+        SynthConfig(lidar_hz=20.0).with_gyro_bias_deg_h(10.0),
+        stop_prob=0.0,
+        first_stop=False,
+        gyro_noise_rad=per_sample,
+    )
+    generate_drive(drive, 25.0, 4, config, progress=False)
+    inputs = _inputs(drive)
+    facts = log_facts(inputs)
+    assert facts.still_heading_drift_deg_h is None
+    assert facts.gyro_noise_deg_sqrt_h == pytest.approx(noise_deg_sqrt_h, rel=0.15)
+    params, choice = resolve(RunParams(), inputs)
+    assert choice.applied == (CAR_GOOD_GYRO if good else {})
+    assert "gyro noise" in choice.reasons[-1]
+    assert choice.reasons[-1].endswith(": a good gyro" if good else ": no gyro heading prior")
+    # the facts as the service stores them say the same
+    assert good_gyro(choice.to_json()["facts"]) is good
 
 
 @pytest.mark.parametrize("log", ["intel", "aces"])
