@@ -45,6 +45,13 @@ def sinc(a: np.ndarray) -> np.ndarray:
     return np.sinc(np.asarray(a) / np.pi)
 
 
+def vehicle_yaw(fog_delta: np.ndarray, fog: Extrinsic | None = None) -> np.ndarray:
+    """(F,) per-sample yaw increments in the vehicle frame from the gyro's (F, 3) ones: its
+    mounting rotation maps them (identity on the real car)."""
+    rotation = np.eye(3) if fog is None else fog.rotation
+    return np.asarray(fog_delta @ rotation[2])
+
+
 def gyro_yaw_increments(
     fog_t: np.ndarray, fog_delta: np.ndarray, stamps: np.ndarray, fog: Extrinsic | None = None
 ) -> np.ndarray:
@@ -56,8 +63,7 @@ def gyro_yaw_increments(
     """
     if fog_delta.ndim != 2 or fog_delta.shape != (fog_t.shape[0], 3):
         raise GeometryError(f"fog_delta must be (F, 3), got {fog_delta.shape}")
-    rotation = np.eye(3) if fog is None else fog.rotation
-    d_yaw = fog_delta @ rotation[2]
+    d_yaw = vehicle_yaw(fog_delta, fog)
     cumulative = np.concatenate([[0.0], np.cumsum(d_yaw)])
     index = np.searchsorted(fog_t, stamps, side="right")
     return np.diff(cumulative[index])
@@ -160,8 +166,7 @@ def gyro_white_noise(
     step = float(np.median(np.diff(fog_t))) * 1e-9
     if step <= 0:
         return None
-    rotation = np.eye(3) if fog is None else fog.rotation
-    d_yaw = fog_delta @ rotation[2]
+    d_yaw = vehicle_yaw(fog_delta, fog)
     window = max(1, int(round(0.1 / step)))
     rate = np.convolve(d_yaw, np.ones(window) / (window * step), mode="same")
     second = np.diff(d_yaw, 2)
