@@ -25,10 +25,7 @@ keyframes (``keyframes``: every ``keyframe_distance`` m, ``keyframe_yaw`` rad or
    the score (``min_score`` of the points), the ambiguity (the best coarse peak outside
    ``exclusion`` of the best must be below ``max_second`` of it: two look-alike
    intersections inside the window, or a street without features along it, fail), and a
-   Mahalanobis gate of the correction against the graph's own prediction (and, for a
-   loop between passes in opposite directions, which may match the wrong one of a row of
-   look-alike objects a few metres along the road, against the calibrated odometry's
-   when the gyro is good: ``odometry_disagrees``); then the loops
+   Mahalanobis gate of the correction against the graph's own prediction; then the loops
    that pass must be pairwise consistent (Pairwise Consistent Measurement set
    maximisation, Mangelson et al. 2018: the cycle of two loops and the chain between
    their ends must close within its covariance): the largest consistent set is kept, and
@@ -36,7 +33,11 @@ keyframes (``keyframes``: every ``keyframe_distance`` m, ``keyframe_yaw`` rad or
    is dropped;
 5. solves the graph with GTSAM (``slam_core.posegraph.solve``; loop edges robust, their
    DCS kernel annealed from ``dcs_anneal`` to ``dcs_phi``) and repeats from 2 for a few
-   ``rounds``: after a solve, candidates that were out of reach come within it;
+   ``rounds``: after a solve, candidates that were out of reach come within it; when the
+   gyro is good, a kept loop between passes in opposite directions (which may match the
+   wrong one of a row of look-alike objects a few metres along the road) must then agree
+   with the odometry as finally calibrated (``odometry_disagrees``), else it is dropped
+   and the graph solved again;
 6. moves the result rigidly onto the filter's poses (``anchored``): the graph holds only
    its first node, the filter's map held the frame over the whole drive (not with the
    calibrated chain, whose tight heading holds the frame from its first node).
