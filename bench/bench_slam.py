@@ -23,6 +23,8 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -60,8 +62,15 @@ def ensure_drive(
         name = f"drive_{config.world}_{config.lidar_hz:g}hz_{name[6:]}_{digest.hexdigest()[:8]}"
     path = cache / name
     if not (path / "ground_truth.tum").is_file():
+        # Written aside and renamed, so benchmarks sharing a cache never read a half drive.
         t0 = time.perf_counter()
-        generate_drive(path, duration_s, seed, config)
+        part = cache / f".{name}.{os.getpid()}"
+        shutil.rmtree(part, ignore_errors=True)
+        generate_drive(part, duration_s, seed, config)
+        try:
+            part.rename(path)
+        except OSError:  # another process finished the same drive first
+            shutil.rmtree(part)
         print(f"generated {path} in {time.perf_counter() - t0:.1f} s", flush=True)
     return path
 

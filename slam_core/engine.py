@@ -44,6 +44,7 @@ Public API (used by the worker service): ``SlamEngine(inputs, params)``, ``n_sca
 
 from __future__ import annotations
 
+import math
 import os
 import tempfile
 import time
@@ -54,7 +55,7 @@ from typing import Any
 
 import numpy as np
 
-from slam_core import kernels
+from slam_core import fpmath, kernels
 from slam_core.calibration import Extrinsic
 from slam_core.config import RunParams
 from slam_core.errors import GeometryError, ParameterError, SlamError
@@ -68,7 +69,7 @@ from slam_core.particle_filter import (
     predict,
     resample_indices,
 )
-from slam_core.se2 import compose, relative_motion
+from slam_core.se2 import compose, relative_motion, wrap
 from slam_core.trajectory import Trajectory
 
 # The online odometry scale (``scale_distance``): steps shorter than this (m) between two
@@ -266,16 +267,18 @@ class SlamEngine:
         if self.state.grid.n_tiles > 0:
             t2 = time.perf_counter()
             if self.state.neff[i] < p.neff_threshold * p.particles:
-                idx = resample_indices(np.exp(self.state.log_weights), p.resampling, self.state.rng)
+                idx = resample_indices(
+                    fpmath.exp(self.state.log_weights), p.resampling, self.state.rng
+                )
                 self.state.particles = self.state.particles[idx]
-                self.state.log_weights = np.full(p.particles, -np.log(p.particles))
+                self.state.log_weights = np.full(p.particles, -math.log(p.particles))
                 self.state.counters["resamples"] += 1
             self.state.timings["resampling"] += time.perf_counter() - t2
         t3 = time.perf_counter()
         self._map_scan(pose, points)
         if p.heading_sigma_deg is not None:
-            gain = 1.0 - np.exp(-min(self.state.since_update[0], 1e6) / p.heading_distance)
-            off = float(np.angle(np.exp(1j * (pose[2] - self._odo[i, 2]))))
+            gain = 1.0 - math.exp(-min(self.state.since_update[0], 1e6) / p.heading_distance)
+            off = float(wrap(pose[2] - self._odo[i, 2]))
             self.state.heading_ref[0] += gain * (off - self.state.heading_ref[0])
         if p.scale_distance is not None:
             self._update_scale(pose, p.scale_distance)
@@ -305,7 +308,7 @@ class SlamEngine:
             c, s = np.cos(st.update_pose[2]), np.sin(st.update_pose[2])
             along = np.array([c * rel[0] - s * rel[1], s * rel[0] + c * rel[1]]) / dist
             ratio = float((pose[:2] - st.update_pose[:2]) @ along) / dist
-            gain = 1.0 - np.exp(-dist / distance)
+            gain = 1.0 - math.exp(-dist / distance)
             scale = st.odo_scale[0] + gain * (ratio - st.odo_scale[0])
             st.odo_scale[0] = min(max(scale, SCALE_BOUNDS[0]), SCALE_BOUNDS[1])
         st.update_pose = pose.copy()
@@ -317,16 +320,14 @@ class SlamEngine:
         t0 = time.perf_counter()
         support = self.obs.supported(self._estimate(), points, state.grid)
         if p.heading_sigma_deg is not None:
-            err = np.angle(
-                np.exp(1j * (state.particles[:, 2] - self._odo[i, 2] - state.heading_ref[0]))
-            )
+            err = wrap(state.particles[:, 2] - self._odo[i, 2] - state.heading_ref[0])
             self.obs.penalise_heading(err, p.heading_sigma_deg)
         self.obs.correlate(state.particles, points, support, state.grid)
         t1 = time.perf_counter()
         if p.move_to_best:
             self.obs.move_to_best(state.particles, state.grid.resolution)
         log_softmax_update(state.log_weights, self.obs.best_score, p.temperature)
-        state.neff[i] = effective_sample_size(np.exp(state.log_weights))
+        state.neff[i] = effective_sample_size(fpmath.exp(state.log_weights))
         state.counters["updates"] += 1
         state.timings["correlation"] += t1 - t0
         state.timings["weighting"] += time.perf_counter() - t1
@@ -335,10 +336,10 @@ class SlamEngine:
         """(3,) pose estimate: best particle, or weighted mean (circular mean of yaw)."""
         if self.params.map_update_from == "best":
             return self.state.particles[int(np.argmax(self.state.log_weights))].copy()
-        w = np.exp(self.state.log_weights)
+        w = fpmath.exp(self.state.log_weights)
         w /= w.sum()
         ref = self.state.particles[int(np.argmax(w)), 2]
-        dyaw = np.angle(np.exp(1j * (self.state.particles[:, 2] - ref)))
+        dyaw = wrap(self.state.particles[:, 2] - ref)
         return np.array(
             [w @ self.state.particles[:, 0], w @ self.state.particles[:, 1], ref + float(w @ dyaw)]
         )

@@ -11,6 +11,7 @@ dtypes are those of the checkpoints of version 1 (``tests/data/engine_state_v1.n
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field, fields
 from typing import Any, Literal
 
@@ -87,7 +88,7 @@ class FilterState:
         return cls(
             rng=np.random.default_rng(params.seed),
             particles=np.zeros((n, 3)),
-            log_weights=np.full(n, -np.log(n)),
+            log_weights=np.full(n, -math.log(n)),
             poses=np.zeros((n_scans, 3)),
             neff=np.full(n_scans, np.nan),
             n_points=np.zeros(n_scans, dtype=np.int32),

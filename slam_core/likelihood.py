@@ -23,6 +23,8 @@ import cv2
 import numpy as np
 from numba import njit, prange
 
+from slam_core import fpmath
+
 
 @dataclass(frozen=True)
 class FieldWindow:
@@ -112,7 +114,7 @@ def field_window(
     d = d[near]
     scale = np.float32(-0.5 * (resolution / sigma) ** 2)
     field = np.zeros(mask.size, dtype=np.float32)
-    field[cells[near]] = np.exp(scale * d * d)
+    field[cells[near]] = fpmath.exp((scale * d * d).astype(np.float64))
     return FieldWindow(field.reshape(mask.shape), ix0, iy0)
 
 

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from slam_core import fpmath
 from slam_core.calibration import EncoderParams
 from slam_core.motion import integrate
 from slam_core.se2 import wrap
@@ -51,7 +52,7 @@ def drivable_path(reference: Trajectory, rate_hz: float) -> WheelPath:
     t = np.union1d(np.arange(t_ref[0], t_ref[-1] + 1, step_ns, dtype=np.int64), t_ref)
     p = reference.poses
     d = np.diff(p, axis=0)
-    heading = np.arctan2(d[:, 1], d[:, 0])
+    heading = fpmath.arctan2(d[:, 1], d[:, 0])
     length = np.hypot(d[:, 0], d[:, 1])
     turn1 = np.where(length > 1e-9, wrap(heading - p[:-1, 2]), 0.0)
     backwards = np.abs(turn1) > np.pi / 2

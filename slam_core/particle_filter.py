@@ -7,12 +7,14 @@ step compiled (it runs once per scan). All randomness comes from the
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Literal
 
 import numpy as np
 from numba import njit
 
+from slam_core import fpmath
 from slam_core.errors import GeometryError, ParameterError
 from slam_core.se2 import compose
 
@@ -99,12 +101,12 @@ def log_softmax_update(log_weights: np.ndarray, scores: np.ndarray, temperature:
         raise ParameterError(f"temperature must be > 0, got {temperature}")
     log_weights += scores / temperature
     log_weights -= log_weights.max()
-    log_weights -= np.log(np.exp(log_weights).sum())
+    log_weights -= math.log(float(fpmath.exp(log_weights).sum()))
 
 
 def softmax(x: np.ndarray) -> np.ndarray:
     """(N,) probabilities ``exp(x) / sum(exp(x))``, computed without overflow."""
-    e = np.exp(x - np.max(x))
+    e = fpmath.exp(np.asarray(x, dtype=np.float64) - np.max(x))
     return e / e.sum()
 
 

@@ -13,12 +13,13 @@ Poses (3,) [x, y, yaw] world, m and rad; points (P, 2) in the vehicle frame, m.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from slam_core import kernels, likelihood
+from slam_core import fpmath, kernels, likelihood
 from slam_core.grid import TiledGrid
 from slam_core.se2 import compose
 
@@ -28,8 +29,8 @@ class MapModel:
     """Log-odds of the submaps and incidence-aware misses (as the run's map:
     ``RunParams.log_odds_*``, ``RunParams.free_stop`` m, 0: off)."""
 
-    log_odds_hit: float = float(np.log(4.0))
-    log_odds_free: float = float(np.log(4.0))
+    log_odds_hit: float = math.log(4.0)
+    log_odds_free: float = math.log(4.0)
     log_odds_clamp: float = 100.0
     free_stop: float = 0.0
 
@@ -223,7 +224,7 @@ def match_covariance(
     flat direction (a corridor) gets a large variance, bounded by the search window."""
     k = (volume.shape[1] - 1) // 2
     offs = (np.arange(volume.shape[1]) - k) * resolution
-    w = np.exp((volume - volume.max()) / temperature)
+    w = fpmath.exp((volume - volume.max()) / temperature)
     w /= w.sum()
     grid_yaw, grid_y, grid_x = np.meshgrid(yaw, offs, offs, indexing="ij")
     o = np.stack([grid_x.ravel(), grid_y.ravel(), grid_yaw.ravel()], 1)

@@ -21,6 +21,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from slam_core import fpmath
 from slam_core.config import RunParams
 from slam_core.io.dataset import Dataset
 from slam_core.motion import gyro_noise_of, odometry_of
@@ -140,7 +141,9 @@ def log_facts(inputs: LogInputs) -> LogFacts:
     dt = np.diff(t).astype(np.float64) * 1e-9
     rate = float(1.0 / np.median(dt)) if dt.size else 0.0
     z = inputs.beam_directions()[:, 2]
-    elevation = float(np.rad2deg(np.arcsin(np.clip(np.abs(z), 0.0, 1.0))).max()) if z.size else 0.0
+    elevation = (
+        float(np.rad2deg(fpmath.arcsin(np.clip(np.abs(z), 0.0, 1.0))).max()) if z.size else 0.0
+    )
     rows = inputs.ranges[:: max(1, inputs.ranges.shape[0] // 2000)]
     valid = rows[rows > 0]
     range_p99 = float(np.percentile(valid, 99)) if valid.size else 0.0

@@ -15,6 +15,7 @@ from typing import Literal
 
 import numpy as np
 
+from slam_core import fpmath
 from slam_core.calibration import Calibration, CameraModel, EncoderParams, Extrinsic, LidarParams
 from slam_core.errors import GeometryError, ParameterError
 
@@ -60,9 +61,9 @@ def _numbers(values: Sequence[float] | np.ndarray) -> str:
 
 def rpy_deg(rotation: np.ndarray) -> tuple[float, float, float]:
     """(roll, pitch, yaw) in degrees of R = Rz(yaw) Ry(pitch) Rx(roll) ("XYZ extrinsic")."""
-    pitch = np.arcsin(np.clip(-rotation[2, 0], -1.0, 1.0))
-    roll = np.arctan2(rotation[2, 1], rotation[2, 2])
-    yaw = np.arctan2(rotation[1, 0], rotation[0, 0])
+    pitch = fpmath.arcsin(np.clip(-rotation[2, 0], -1.0, 1.0))
+    roll = fpmath.arctan2(rotation[2, 1], rotation[2, 2])
+    yaw = fpmath.arctan2(rotation[1, 0], rotation[0, 0])
     return (float(np.rad2deg(roll)), float(np.rad2deg(pitch)), float(np.rad2deg(yaw)))
 
 

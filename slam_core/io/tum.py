@@ -12,6 +12,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.csv as pacsv
 
+from slam_core import fpmath
 from slam_core.errors import DatasetError
 from slam_core.io.sensors import numeric_numpy
 from slam_core.trajectory import Trajectory
@@ -126,6 +127,6 @@ def read_tum(path: Path) -> Trajectory:
         index = int(np.flatnonzero(np.diff(t_ns) <= 0)[0]) + 1
         raise DatasetError(f"timestamp {t_ns[index]} ns does not increase", file=path)
     qx, qy, qz, qw = values[:, 3], values[:, 4], values[:, 5], values[:, 6]
-    yaw = np.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+    yaw = fpmath.arctan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
     poses = np.column_stack([values[:, 0], values[:, 1], np.unwrap(yaw)])
     return Trajectory(t_ns=t_ns, poses=poses)

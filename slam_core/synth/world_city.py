@@ -10,6 +10,8 @@ All sizes come from ``SynthConfig``'s city fields (``blocks_*``, ``block_*``, ``
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from slam_core.synth.blocks import Lots, Row, build_world
@@ -36,7 +38,7 @@ def city_block(
 ) -> list[Row]:
     """Axis-aligned buildings of one block, one per non-empty lot."""
     out = []
-    log_h = np.log([config.building_height_min_m, config.building_height_max_m])
+    log_h = (math.log(config.building_height_min_m), math.log(config.building_height_max_m))
     # Split rows along x first, then each row along y on its own cuts, so lot
     # boundaries do not line up across the whole block.
     xs = _split(rng, span_x[0], span_x[1], config)
@@ -50,7 +52,7 @@ def city_block(
             y0, y1 = c + inset[2], d - inset[3]
             if x1 - x0 < 3.0 or y1 - y0 < 3.0:
                 continue
-            height = float(np.exp(rng.uniform(*log_h)))
+            height = math.exp(rng.uniform(*log_h))
             out.append((x0, y0, x1, y1, height))
     return out
 
