@@ -32,10 +32,10 @@ from scipy.optimize import minimize_scalar
 from slam_core import posegraph as pg
 from slam_core import se2
 from slam_core.posegraph_odometry import calibrated_odometry
+from slam_core.trajectory import per_second_motion
 
 # chi-square quantile, 1 degree of freedom, 0.999
 CHI2_1DOF_999 = 10.83
-SECOND_NS = 1_000_000_000
 DEG_H = math.radians(1.0) / 3600.0  # rad/s per deg/h
 # Whole seconds standing still needed to measure the gyro: as many as the profile needs to
 # call it good, so every log that gets the good-gyro settings gets its bias checked (at 10,
@@ -93,17 +93,8 @@ def still_heading_noise(t_ns: np.ndarray, poses: np.ndarray, min_still_s: int) -
     ``t_ns`` (N,): the spread of its heading change over the whole seconds the vehicle
     stood still (the bias's share is the same every second, so the spread is the noise);
     ``None`` with fewer than ``min_still_s`` such seconds."""
-    t = np.asarray(t_ns, dtype=np.int64)
-    if t.shape[0] < 2 or t[-1] - t[0] < 2 * SECOND_NS:
-        return None
-    grid = np.arange(t[0], t[-1], SECOND_NS, dtype=np.int64)
-    tt = (t - t[0]).astype(np.float64)
-    gg = (grid - t[0]).astype(np.float64)
-    x = np.interp(gg, tt, poses[:, 0])
-    y = np.interp(gg, tt, poses[:, 1])
-    yaw = np.interp(gg, tt, np.unwrap(poses[:, 2]))
-    still = np.hypot(np.diff(x), np.diff(y)) < 1e-6
-    turn = np.diff(yaw)[still]
+    distance, turn = per_second_motion(t_ns, poses)
+    turn = turn[distance < 1e-6]
     if turn.size < max(2, min_still_s):
         return None
     return float(np.std(turn, ddof=1))

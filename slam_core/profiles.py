@@ -26,7 +26,7 @@ from slam_core.config import RunParams
 from slam_core.io.dataset import Dataset
 from slam_core.motion import gyro_noise_of, odometry_of
 from slam_core.posegraph_bias import MIN_STILL_S
-from slam_core.trajectory import Trajectory
+from slam_core.trajectory import Trajectory, per_second_motion
 
 
 class LogInputs(Protocol):
@@ -92,7 +92,6 @@ DEG_SQRT_H = math.radians(1.0) / 60.0  # rad/sqrt(s) per deg/sqrt(h)
 INDOOR_MAX_SPEED_MPS = 3.0
 # Beams within this angle of the horizontal plane count as a level (2D) scanner.
 LEVEL_MAX_ELEVATION_DEG = 3.0
-SECOND_NS = 1_000_000_000
 
 
 @dataclass(frozen=True)
@@ -148,16 +147,9 @@ def log_facts(inputs: LogInputs) -> LogFacts:
     valid = rows[rows > 0]
     range_p99 = float(np.percentile(valid, 99)) if valid.size else 0.0
     odo = inputs.odometry
-    # speed over whole seconds: odometry stamps can be jittered or repeated (CARMEN), and a
-    # per-sample speed over a microsecond step is meaningless
-    if len(odo) > 1 and odo.t_ns[-1] - odo.t_ns[0] >= 2 * SECOND_NS:
-        grid = np.arange(odo.t_ns[0], odo.t_ns[-1], SECOND_NS, dtype=np.int64)
-        at = odo.interpolate(grid)
-        speed = np.hypot(*np.diff(at[:, :2], axis=0).T)
-        turn = np.abs(np.diff(at[:, 2]))[speed < 1e-3]
-    else:
-        speed = np.zeros(0)
-        turn = np.zeros(0)
+    # over whole seconds: a per-sample speed over a microsecond step is meaningless
+    speed, turn = per_second_motion(odo.t_ns, odo.poses)
+    turn = np.abs(turn[speed < 1e-3])
     drift = float(np.rad2deg(np.median(turn)) * 3600.0) if turn.size >= MIN_STILL_S else None
     moving = speed[speed > 0.05]
     speed_p90 = float(np.percentile(moving, 90)) if moving.size else 0.0

@@ -8,6 +8,8 @@ import numpy as np
 
 from slam_core.errors import GeometryError
 
+SECOND_NS = 1_000_000_000
+
 
 @dataclass(frozen=True)
 class Trajectory:
@@ -51,3 +53,17 @@ class Trajectory:
         src = (self.t_ns - t0).astype(np.float64)
         dst = (np.asarray(t_ns, dtype=np.int64) - t0).astype(np.float64)
         return np.stack([np.interp(dst, src, self.poses[:, i]) for i in range(3)], axis=1)
+
+
+def per_second_motion(t_ns: np.ndarray, poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distance (m) and heading change (rad) over each whole second from the first stamp,
+    (S,) each, of ``poses`` (N, 3) at ``t_ns`` (N,), linear between samples in x, y and
+    unwrapped yaw; empty under two samples or two seconds. Whole seconds because odometry
+    stamps can be jittered or repeated (CARMEN): the seconds the vehicle stood still, where
+    the profile reads the gyro's drift and the bias check its noise, come from here."""
+    t = np.asarray(t_ns, dtype=np.int64)
+    if t.shape[0] < 2 or t[-1] - t[0] < 2 * SECOND_NS:
+        return np.zeros(0), np.zeros(0)
+    unwrapped = np.column_stack([poses[:, :2], np.unwrap(poses[:, 2])])
+    at = Trajectory(t, unwrapped).interpolate(np.arange(t[0], t[-1], SECOND_NS, dtype=np.int64))
+    return np.hypot(*np.diff(at[:, :2], axis=0).T), np.diff(at[:, 2])
