@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -44,7 +46,7 @@ def test_field_window_is_the_gaussian_of_the_distance_to_occupied_cells() -> Non
 def test_field_window_distances_are_exact_square_roots() -> None:
     """Bit for bit: the field is computed from the correctly rounded square root of each
     cell's integer squared distance (OpenCV's own square root differed by an ulp from
-    process to process, so a back end's result did too)."""
+    process to process, so a back end's result did too) and the C library's exp."""
     grid = TiledGrid(0.2, 8)
     _trace(grid, np.zeros(3), _walls()[::40])  # a few points, so distances reach far
     sigma, res = 2.0, 0.2  # and a wide field
@@ -59,7 +61,9 @@ def test_field_window_distances_are_exact_square_roots() -> None:
     scale = np.float32(-0.5 * (res / sigma) ** 2)
     near = dist < np.float32(4.0 * sigma / res)
     want = np.zeros_like(dist)
-    want[near] = np.exp(scale * dist[near] * dist[near])
+    # the exponential of the float32 argument taken in float64 by slam_core.fpmath, whose
+    # bits do not depend on the CPU, then rounded to float32
+    want[near] = [math.exp(float(v)) for v in scale * dist[near] * dist[near]]
     assert np.array_equal(win.field, want)
 
 
