@@ -67,6 +67,8 @@ def ensure_drive(
         part = cache / f".{name}.{os.getpid()}"
         shutil.rmtree(part, ignore_errors=True)
         generate_drive(part, duration_s, seed, config)
+        if path.is_dir() and not (path / "ground_truth.tum").is_file():
+            shutil.rmtree(path, ignore_errors=True)  # a half drive an interrupted run left
         try:
             part.rename(path)
         except OSError:  # another process finished the same drive first
