@@ -42,7 +42,7 @@ from slam_core.io.dataset import open_dataset
 from slam_core.metrics import trajectory_error
 from slam_core.motion import odometry_of
 from slam_core.pipeline import prepare_inputs
-from slam_core.posegraph_loops import BackendParams
+from slam_core.posegraph_loops import BackendParams, along_axis
 from slam_core.profiles import resolve
 from slam_core.synth import SynthConfig
 from slam_core.trajectory import Trajectory
@@ -103,16 +103,23 @@ def with_overrides(bp: BackendParams, items: list[str]) -> BackendParams:
 
 def loop_errors(c: Any, t_ns: np.ndarray, truth: Trajectory) -> tuple[np.ndarray, np.ndarray]:
     """(L,) position error (m) and (L,) absolute yaw error (deg) of each kept loop against
-    the truth's relative pose."""
-    if not c.graph.loops:
+    the truth's relative pose; of an along-only loop, the error across the street."""
+    loops = c.graph.loops
+    if not loops:
         return np.zeros(0), np.zeros(0)
     gt = truth.interpolate(t_ns[c.key])
-    j = np.array([lp.j for lp in c.graph.loops])
-    i = np.array([lp.i for lp in c.graph.loops])
-    z = np.array([lp.z for lp in c.graph.loops])
+    j = np.array([lp.j for lp in loops])
+    i = np.array([lp.i for lp in loops])
+    z = np.array([lp.z for lp in loops])
     true = se2.between(gt[j], gt[i])
     yaw = np.degrees(np.abs(se2.wrap(z[:, 2] - true[:, 2])))
-    return np.hypot(*(z[:, :2] - true[:, :2]).T), yaw
+    e = z[:, :2] - true[:, :2]
+    err = np.hypot(*e.T)
+    for k, lp in enumerate(loops):
+        if lp.along_only:
+            a = along_axis(lp.z) + np.pi / 2
+            err[k] = abs(e[k, 0] * np.cos(a) + e[k, 1] * np.sin(a))
+    return err, yaw
 
 
 def ate(poses: np.ndarray, t_ns: np.ndarray, truth: Trajectory) -> tuple[float, float]:

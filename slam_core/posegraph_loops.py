@@ -24,7 +24,10 @@ keyframes (``keyframes``: every ``keyframe_distance`` m, ``keyframe_yaw`` rad or
 4. verifies a match three ways, so that repetitive streets do not close false loops:
    the score (``min_score`` of the points), the ambiguity (the best coarse peak outside
    ``exclusion`` of the best must be below ``max_second`` of it: two look-alike
-   intersections inside the window, or a street without features along it, fail), and a
+   intersections inside the window, or a street without features along it, fail; with
+   ``loop_along_sigma``, a match whose second peak lies only along the street is kept,
+   its offset along the street left free and its heading loose: it still knows the
+   offset across the road), and a
    Mahalanobis gate of the correction against the graph's own prediction; then the loops
    that pass must be pairwise consistent (Pairwise Consistent Measurement set
    maximisation, Mangelson et al. 2018: the cycle of two loops and the chain between
@@ -61,7 +64,7 @@ from slam_core import se2
 from slam_core.errors import GeometryError
 from slam_core.lidar_scale import LidarScale, LidarScaleParams, lidar_scale
 from slam_core.likelihood import FieldWindow
-from slam_core.posegraph_bias import BiasCheck, BiasCheckParams, check_bias
+from slam_core.posegraph_bias import CHI2_1DOF_999, BiasCheck, BiasCheckParams, check_bias
 from slam_core.posegraph_match import (
     KeyframeScans,
     MapModel,
@@ -176,6 +179,17 @@ class BackendParams:
     pcm_travel: float = 300.0  # loops farther apart are not compared
     loop_sigma_xy: float = 0.2
     loop_sigma_yaw_deg: float = 0.5
+    # a match ambiguous only along the track (its second peak, outside ``exclusion``
+    # across the query's heading or ``exclusion_yaw_deg`` in yaw, is below
+    # ``max_second``: a street of uniform facades, passed again in either direction)
+    # still knows the offset across the road: it is kept with this std along the street
+    # (m; large: the offset it found there is arbitrary, and at 10 m its pull bent the
+    # held-out grid 10 Hz s4 drive 0.09 -> 0.64 m; 0: such matches are rejected) ...
+    loop_along_sigma: float = 0.0
+    # ... and a yaw std in the graph of at least this (deg): its heading, from two long
+    # lines, was biased by 0.1-0.2 deg on the independent simulator's blocks (at the
+    # other loops' 1 deg, blocks 20 Hz s2 went 0.139 -> 0.150 of DR; at 3, 0.083)
+    loop_along_sigma_yaw_deg: float = 0.0
     # the loops' yaw std in the graph (verification and PCM keep ``loop_sigma_yaw_deg``):
     # against a calibrated gyro's chain a loop's yaw, matched from a 2 m query cloud (off
     # by up to 1.3 deg on the matrix), is the weaker heading (``GOOD_GYRO``)
@@ -257,7 +271,8 @@ class BackendParams:
 # and 0.01 deg per keyframe, against the filter's 2-3 cm and 0.3 deg), and the graph keeps
 # its own frame (its first node, where the odometry starts) rather than the filter's.
 # bench/RESULTS.md, session 5; the loops' looser yaw in the graph: session 8; the
-# opposite-pass loops' looser along-track: session 9.
+# opposite-pass loops' looser along-track: session 9; matches ambiguous only along the
+# street kept, along-track free: session 13.
 GOOD_GYRO: dict[str, object] = {
     "odo_calibrate": True,
     "lidar_scale": True,
@@ -271,6 +286,8 @@ GOOD_GYRO: dict[str, object] = {
     "loop_solve_sigma_yaw_deg": 1.0,
     "loop_opposite_sigma_along": 1.0,
     "loop_opposite_odo_q_xy": 0.015**2,
+    "loop_along_sigma": 1000.0,
+    "loop_along_sigma_yaw_deg": 3.0,
 }
 
 
@@ -463,6 +480,7 @@ class Loop:
     i: int
     z: np.ndarray
     cov: np.ndarray
+    along_only: bool = False  # ambiguous along the track: ``cov`` leaves that offset free
 
 
 @dataclass
@@ -478,6 +496,7 @@ class LoopStats:
     odometry: int = 0
     inconsistent: int = 0
     accepted: int = 0
+    along_only: int = 0  # of the accepted
     rounds: list[int] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, object]:
@@ -491,6 +510,7 @@ class LoopStats:
             "rejected_odometry": self.odometry,
             "rejected_inconsistent": self.inconsistent,
             "accepted": self.accepted,
+            "accepted_along_only": self.along_only,
             "accepted_per_round": list(self.rounds),
         }
 
@@ -583,16 +603,37 @@ def verify_match(
     p = params
     if m.score < p.min_score:
         return "weak"
-    if m.second > p.max_second:
+    along = along_only(m, p)
+    if m.second > p.max_second and not along:
         return "ambiguous"
     e = m.pose - guess
     e[2] = float(se2.wrap(e[2]))
     cov = prior_cov + np.diag(
         [p.loop_sigma_xy**2, p.loop_sigma_xy**2, math.radians(p.loop_sigma_yaw_deg) ** 2]
     )
+    if along:
+        u = np.array([math.cos(guess[2]), math.sin(guess[2])])
+        cov[:2, :2] += p.loop_along_sigma**2 * np.outer(u, u)
     if float(e @ np.linalg.solve(cov, e)) > p.mahalanobis:
         return "mahalanobis"
     return None
+
+
+def along_only(m: Match, params: BackendParams) -> bool:
+    """Whether the match ``m`` is ambiguous along the track only, and such matches are
+    kept (``loop_along_sigma``)."""
+    p = params
+    return p.loop_along_sigma > 0 and m.second > p.max_second >= m.second_across
+
+
+def along_axis(z: np.ndarray) -> float:
+    """The street's direction (rad, in the earlier keyframe's frame) of a loop ``z`` (3,):
+    half way between the two passes' headings as axes (either direction of travel)."""
+    return 0.5 * math.remainder(float(z[2]), math.pi)
+
+
+def _unit(angle: float) -> np.ndarray:
+    return np.array([math.cos(angle), math.sin(angle)])
 
 
 def odometry_disagrees(
@@ -607,6 +648,9 @@ def odometry_disagrees(
         return False
     e = loop.z[:2] - se2.between(odometry[loop.j], odometry[loop.i])[:2]
     var = p.loop_opposite_odo_q_xy * float(dist[loop.i] - dist[loop.j]) + p.loop_sigma_xy**2
+    if loop.along_only:  # its offset along the street is not measured
+        across = float(e @ _unit(along_axis(loop.z) + math.pi / 2))
+        return across**2 / var > CHI2_1DOF_999
     return float(e @ e) / var > CHI2_2DOF_999
 
 
@@ -786,6 +830,7 @@ def optimise_keyframes(
             x = _solve_annealed(x, edges, p)
         loops = fit
     stats.accepted = len(loops)
+    stats.along_only = sum(lp.along_only for lp in loops)
     if calibration is not None and not loops:
         # no loop was solved: the calibrated chain alone
         edges = base
@@ -824,14 +869,19 @@ def anchored(corrected: np.ndarray, reference: np.ndarray, weights: np.ndarray) 
 
 def with_loops(base: pg.Edges, loops: Sequence[Loop], p: BackendParams) -> pg.Edges:
     """``base`` and the ``loops``, whose yaw variance is at least that of
-    ``loop_solve_sigma_yaw_deg`` in the graph, and, for loops between passes in opposite
-    directions, whose along-track variance grows by ``loop_opposite_sigma_along`` squared."""
+    ``loop_solve_sigma_yaw_deg`` in the graph (of an along-only loop, of
+    ``loop_along_sigma_yaw_deg``), and, for loops between passes in opposite directions,
+    whose along-track variance grows by ``loop_opposite_sigma_along`` squared."""
     edges = pg.Edges(base.i, base.j, base.z, base.info, base.kind)
     if loops:
         cov = np.array([lp.cov for lp in loops])
         cov[:, 2, 2] = np.maximum(cov[:, 2, 2], math.radians(p.loop_solve_sigma_yaw_deg) ** 2)
-        # along-track is the x axis of j's frame
-        opposite = np.array([math.cos(lp.z[2]) < 0 for lp in loops])
+        along = np.array([lp.along_only for lp in loops])
+        cov[along, 2, 2] = np.maximum(
+            cov[along, 2, 2], math.radians(p.loop_along_sigma_yaw_deg) ** 2
+        )
+        # along-track is the x axis of j's frame (an along-only loop's is free already)
+        opposite = np.array([math.cos(lp.z[2]) < 0 and not lp.along_only for lp in loops])
         cov[opposite, 0, 0] += p.loop_opposite_sigma_along**2
         info = np.linalg.inv(cov)
         edges.extend(
@@ -893,7 +943,14 @@ def _detect(
         if why is not None:
             setattr(stats, why, getattr(stats, why) + 1)
             continue
-        new.append(Loop(cand.j, cand.i, se2.between(x[cand.j], m.pose), loop_cov_j))
+        z = se2.between(x[cand.j], m.pose)
+        if along_only(m, p):
+            u = _unit(along_axis(z))
+            cov = loop_cov_j.copy()
+            cov[:2, :2] += p.loop_along_sigma**2 * np.outer(u, u)
+            new.append(Loop(cand.j, cand.i, z, cov, True))
+        else:
+            new.append(Loop(cand.j, cand.i, z, loop_cov_j))
     return new
 
 

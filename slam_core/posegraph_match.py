@@ -51,12 +51,15 @@ class Search:
 class Match:
     """A scan match: ``pose`` (3,) the matched world pose; ``score`` the fine score as a
     fraction of the points; ``second`` the best coarse score outside the exclusion zone
-    over the best coarse score (1 = ambiguous); ``n_points`` the points used."""
+    over the best coarse score (1 = ambiguous); ``n_points`` the points used;
+    ``second_across`` as ``second``, outside a band along the query's heading instead (low
+    where only the along-track offset is ambiguous: a street of uniform facades)."""
 
     pose: np.ndarray
     score: float
     second: float
     n_points: int
+    second_across: float = 1.0
 
 
 def scan_points(
@@ -216,6 +219,26 @@ def second_best(
     return float(volume[keep].max()) if keep.any() else -np.inf
 
 
+def second_best_across(
+    volume: np.ndarray,
+    yaw: np.ndarray,
+    resolution: float,
+    excl: float,
+    excl_yaw: float,
+    heading: float,
+) -> float:
+    """Best score of ``volume`` (Y, W, W; rows y, columns x offsets, world frame) farther
+    than ``excl`` m across ``heading`` (rad, world) from its maximum, or ``excl_yaw`` rad
+    from it in yaw, at any offset along it (-inf if nothing is that far)."""
+    j, a, b = np.unravel_index(int(np.argmax(volume)), volume.shape)
+    k = (volume.shape[1] - 1) // 2
+    offs = (np.arange(volume.shape[1]) - k) * resolution
+    across = math.cos(heading) * offs[:, None] - math.sin(heading) * offs[None, :]  # (W_y, W_x)
+    far = np.abs(across - across[a, b]) > excl
+    keep = far[None, :, :] | (np.abs(yaw - yaw[j]) > excl_yaw)[:, None, None]
+    return float(volume[keep].max()) if keep.any() else -np.inf
+
+
 def match_covariance(
     volume: np.ndarray, yaw: np.ndarray, resolution: float, temperature: float
 ) -> np.ndarray:
@@ -304,6 +327,10 @@ def match(
     n = points.shape[0]
     pose_c, best_c, vol, yaw = correlate(coarse, coarse_search, guess, points)
     second = second_best(vol, yaw, coarse_search.resolution, exclusion, exclusion_yaw)
+    across = second_best_across(
+        vol, yaw, coarse_search.resolution, exclusion, exclusion_yaw, float(guess[2])
+    )
     pose_f, best_f, _, _ = correlate(fine, fine_search, pose_c, points)
     ratio = second / best_c if best_c > 0 else 1.0
-    return Match(pose_f, best_f / max(n, 1), float(ratio), n)
+    ratio_across = across / best_c if best_c > 0 else 1.0
+    return Match(pose_f, best_f / max(n, 1), float(ratio), n, float(ratio_across))

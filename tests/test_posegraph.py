@@ -179,6 +179,78 @@ def test_match_recovers_an_offset_on_the_lattice() -> None:
     assert pl.verify_match(m, guess, np.diag([4.0, 4.0, 0.01]), p) is None
 
 
+def _street_match(walls: np.ndarray, truth: np.ndarray, guess: np.ndarray) -> pm.Match:
+    """The match of a scan from ``truth`` started at ``guess`` against a map of scans
+    taken every metre along the x axis (y = 0) over 100 m."""
+    map_poses = _route([(0.0, 0.0), (100.0, 0.0)])
+    scans = pm.KeyframeScans(map_poses, [_scan(q, walls) for q in map_poses], np.zeros(2))
+    coarse = pm.field_of(pm.build_grid(scans, 0.4), 0.6, 30)
+    fine = pm.field_of(pm.build_grid(scans, 0.2), 0.4, 10)
+    return pm.match(
+        coarse,
+        fine,
+        pm.Search(0.4, 0.6, 5.0, 6.0, 1.0),
+        pm.Search(0.2, 0.4, 0.6, 1.5, 0.25),
+        guess,
+        _scan(truth, walls),
+        2.0,
+        np.deg2rad(4.0),
+    )
+
+
+def test_a_street_of_uniform_facades_is_ambiguous_along_it_only() -> None:
+    """Two blank facades 16 m apart: a match there is as good anywhere along the street
+    (rejected as ambiguous by default) but not across it or in heading, so with
+    ``loop_along_sigma`` it is kept, with the along-track offset left free in the
+    verification. Facades every 4 m across (a second peak across the road) stay
+    ambiguous either way."""
+    street = np.array([[-60.0, -8.0, 260.0, -8.0], [-60.0, 8.0, 260.0, 8.0]])
+    truth = np.array([50.0, 1.0, 0.02])
+    guess = truth + np.array([1.6, -0.8, np.deg2rad(2.0)])
+    m = _street_match(street, truth, guess)
+    assert m.second > 0.95  # along the street
+    assert m.second_across < pl.BackendParams().max_second
+    assert abs(m.pose[1] - truth[1]) < 0.15  # across the road
+    assert abs(se2.wrap(m.pose[2] - truth[2])) < np.deg2rad(0.5)
+    prior = np.diag([4.0, 4.0, 0.01])
+    p = pl.BackendParams()
+    assert pl.verify_match(m, guess, prior, p) == "ambiguous"
+    kept = dataclasses.replace(p, loop_along_sigma=10.0)
+    assert pl.along_only(m, kept) and not pl.along_only(m, p)
+    assert pl.verify_match(m, guess, prior, kept) is None
+    # a tight prior: the free along-track offset still passes, an offset across does not
+    tight = np.diag([0.01, 0.01, 1e-4])
+    along_guess = np.array([m.pose[0] + 3.0, m.pose[1], m.pose[2]])
+    assert pl.verify_match(m, along_guess, tight, kept) is None
+    across_guess = np.array([m.pose[0], m.pose[1] + 1.5, m.pose[2]])
+    assert pl.verify_match(m, across_guess, tight, kept) == "mahalanobis"
+    rows = np.array([[-60.0, y, 260.0, y] for y in np.arange(-10.0, 10.1, 4.0)])
+    m = _street_match(rows, truth, guess)
+    assert m.second_across > 0.8
+    assert not pl.along_only(m, kept)
+    assert pl.verify_match(m, guess, prior, kept) == "ambiguous"
+
+
+def test_an_along_only_loop_holds_the_graph_across_the_street_only() -> None:
+    """With the good-gyro settings, a loop between opposite passes of a street running at
+    30 deg in the earlier keyframe's frame: its information along that street is nil, its
+    yaw's is that of 3 deg, and across the street it keeps the loop's 0.2 m."""
+    p = dataclasses.replace(pl.BackendParams(), **pl.GOOD_GYRO)  # type: ignore[arg-type]
+    a = math.radians(30.0)
+    z = np.array([5.0 * math.cos(a), 5.0 * math.sin(a), math.pi + 2 * a])
+    assert pl.along_axis(z) == pytest.approx(a)
+    u, n = np.array([math.cos(a), math.sin(a)]), np.array([-math.sin(a), math.cos(a)])
+    cov = np.diag([0.2**2, 0.2**2, math.radians(0.5) ** 2])
+    cov[:2, :2] += p.loop_along_sigma**2 * np.outer(u, u)
+    edges = pl.with_loops(pg.Edges(), [pl.Loop(0, 1, z, cov, along_only=True)], p)
+    info = edges.info[0]
+    assert u @ info[:2, :2] @ u < 1e-5
+    assert n @ info[:2, :2] @ n == pytest.approx(1 / 0.2**2, rel=1e-3)
+    assert info[2, 2] == pytest.approx(1 / math.radians(3.0) ** 2, rel=1e-6)
+    plain = pl.with_loops(pg.Edges(), [pl.Loop(0, 1, z, np.diag([0.04, 0.04, 1e-4]))], p)
+    assert plain.info[0, 2, 2] == pytest.approx(1 / math.radians(1.0) ** 2, rel=1e-6)
+
+
 def test_pcm_keeps_the_consistent_loops_and_drops_a_look_alike_group() -> None:
     """Loops of a revisit, plus a smaller group that claims the look-alike intersection one
     block (30 m) along: each group is self-consistent, only the larger one survives; and
@@ -654,6 +726,11 @@ def test_opposite_pass_loop_to_the_next_parked_car_disagrees_with_the_odometry()
         assert math.cos(true.z[2]) < 0
         assert not pl.odometry_disagrees(true, odometry, dist, p)
         assert pl.odometry_disagrees(pl.Loop(j, i, true.z + along, cov), odometry, dist, p)
+        # an along-only loop (a street of blank facades) is judged across the road only
+        free = pl.Loop(j, i, true.z + along, cov, along_only=True)
+        assert not pl.odometry_disagrees(free, odometry, dist, p)
+        across = pl.Loop(j, i, true.z + along[[1, 0, 2]], cov, along_only=True)
+        assert pl.odometry_disagrees(across, odometry, dist, p)
     same = pl.Loop(10, 2 * n - 10, np.array([4.5, 0.0, 0.0]), cov)  # not opposite: not judged
     assert not pl.odometry_disagrees(same, odometry, dist, p)
     off = dataclasses.replace(p, loop_opposite_odo_q_xy=0.0)
