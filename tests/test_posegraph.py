@@ -151,51 +151,39 @@ def test_keyframes_thin_instead_of_refusing_and_carry_follows() -> None:
 
 
 # --- matching and verification ----------------------------------------------------------
-def test_match_recovers_an_offset_on_the_lattice() -> None:
-    walls = _lattice()
-    p = pl.BackendParams()
-    map_poses = _route([(25.0, 25.0), (45.0, 25.0)])
-    points = [_scan(q, walls) for q in map_poses]
-    coarse = pm.field_of(
-        pm.build_grid(pm.KeyframeScans(map_poses, points, np.zeros(2)), 0.4), 0.6, 30
-    )
-    fine = pm.field_of(
-        pm.build_grid(pm.KeyframeScans(map_poses, points, np.zeros(2)), 0.2), 0.4, 10
-    )
-    truth = np.array([30.0, 26.0, 0.3])
-    guess = truth + np.array([1.5, -1.0, np.deg2rad(3.0)])
-    m = pm.match(
-        coarse,
-        fine,
-        pm.Search(0.4, 0.6, 3.0, 6.0, 1.0),
-        pm.Search(0.2, 0.4, 0.6, 1.5, 0.25),
-        guess,
-        _scan(truth, walls),
-        2.0,
-        np.deg2rad(4.0),
-    )
-    assert np.hypot(*(m.pose[:2] - truth[:2])) < 0.15  # 1.8 m and 3 deg off at the start
-    assert abs(se2.wrap(m.pose[2] - truth[2])) < np.deg2rad(0.5)
-    assert pl.verify_match(m, guess, np.diag([4.0, 4.0, 0.01]), p) is None
-
-
-def _street_match(walls: np.ndarray, truth: np.ndarray, guess: np.ndarray) -> pm.Match:
-    """The match of a scan from ``truth`` started at ``guess`` against a map of scans
-    taken every metre along the x axis (y = 0) over 100 m."""
-    map_poses = _route([(0.0, 0.0), (100.0, 0.0)])
+def _matched(
+    walls: np.ndarray, map_poses: np.ndarray, truth: np.ndarray, guess: np.ndarray, xy: float
+) -> pm.Match:
+    """The match of a scan from ``truth``, started at ``guess`` and searched +-``xy`` m,
+    against a map of the scans from ``map_poses``."""
     scans = pm.KeyframeScans(map_poses, [_scan(q, walls) for q in map_poses], np.zeros(2))
     coarse = pm.field_of(pm.build_grid(scans, 0.4), 0.6, 30)
     fine = pm.field_of(pm.build_grid(scans, 0.2), 0.4, 10)
     return pm.match(
         coarse,
         fine,
-        pm.Search(0.4, 0.6, 5.0, 6.0, 1.0),
+        pm.Search(0.4, 0.6, xy, 6.0, 1.0),
         pm.Search(0.2, 0.4, 0.6, 1.5, 0.25),
         guess,
         _scan(truth, walls),
         2.0,
         np.deg2rad(4.0),
     )
+
+
+def test_match_recovers_an_offset_on_the_lattice() -> None:
+    p = pl.BackendParams()
+    truth = np.array([30.0, 26.0, 0.3])
+    guess = truth + np.array([1.5, -1.0, np.deg2rad(3.0)])
+    m = _matched(_lattice(), _route([(25.0, 25.0), (45.0, 25.0)]), truth, guess, 3.0)
+    assert np.hypot(*(m.pose[:2] - truth[:2])) < 0.15  # 1.8 m and 3 deg off at the start
+    assert abs(se2.wrap(m.pose[2] - truth[2])) < np.deg2rad(0.5)
+    assert pl.verify_match(m, guess, np.diag([4.0, 4.0, 0.01]), p) is None
+
+
+def _street_match(walls: np.ndarray, truth: np.ndarray, guess: np.ndarray) -> pm.Match:
+    """``_matched`` against scans taken every metre along the x axis over 100 m."""
+    return _matched(walls, _route([(0.0, 0.0), (100.0, 0.0)]), truth, guess, 5.0)
 
 
 def test_a_street_of_uniform_facades_is_ambiguous_along_it_only() -> None:
