@@ -42,7 +42,7 @@ from slam_core.io.dataset import open_dataset
 from slam_core.metrics import trajectory_error
 from slam_core.motion import odometry_of
 from slam_core.pipeline import prepare_inputs
-from slam_core.posegraph_loops import BackendParams, along_axis
+from slam_core.posegraph_loops import BackendParams, across_street
 from slam_core.profiles import resolve
 from slam_core.synth import SynthConfig
 from slam_core.trajectory import Trajectory
@@ -117,8 +117,7 @@ def loop_errors(c: Any, t_ns: np.ndarray, truth: Trajectory) -> tuple[np.ndarray
     err = np.hypot(*e.T)
     for k, lp in enumerate(loops):
         if lp.along_only:
-            a = along_axis(lp.z) + np.pi / 2
-            err[k] = abs(e[k, 0] * np.cos(a) + e[k, 1] * np.sin(a))
+            err[k] = abs(across_street(lp.z, e[k]))
     return err, yaw
 
 

@@ -611,9 +611,8 @@ def verify_match(
     cov = prior_cov + np.diag(
         [p.loop_sigma_xy**2, p.loop_sigma_xy**2, math.radians(p.loop_sigma_yaw_deg) ** 2]
     )
-    if along:
-        u = np.array([math.cos(guess[2]), math.sin(guess[2])])
-        cov[:2, :2] += p.loop_along_sigma**2 * np.outer(u, u)
+    if along:  # the query's heading is along the street
+        _free_along(cov, float(guess[2]), p.loop_along_sigma)
     if float(e @ np.linalg.solve(cov, e)) > p.mahalanobis:
         return "mahalanobis"
     return None
@@ -632,8 +631,18 @@ def along_axis(z: np.ndarray) -> float:
     return 0.5 * math.remainder(float(z[2]), math.pi)
 
 
-def _unit(angle: float) -> np.ndarray:
-    return np.array([math.cos(angle), math.sin(angle)])
+def across_street(z: np.ndarray, offset: np.ndarray) -> float:
+    """The component of ``offset`` (2,), in the earlier keyframe's frame, across the
+    street of the loop ``z`` (3,) (``along_axis``)."""
+    a = along_axis(z) + math.pi / 2
+    return float(offset @ np.array([math.cos(a), math.sin(a)]))
+
+
+def _free_along(cov: np.ndarray, angle: float, sigma: float) -> None:
+    """Add ``sigma`` squared to the position block of ``cov`` (3, 3), in place, along the
+    direction ``angle`` (rad, ``cov``'s frame)."""
+    u = np.array([math.cos(angle), math.sin(angle)])
+    cov[:2, :2] += sigma**2 * np.outer(u, u)
 
 
 def odometry_disagrees(
@@ -649,8 +658,7 @@ def odometry_disagrees(
     e = loop.z[:2] - se2.between(odometry[loop.j], odometry[loop.i])[:2]
     var = p.loop_opposite_odo_q_xy * float(dist[loop.i] - dist[loop.j]) + p.loop_sigma_xy**2
     if loop.along_only:  # its offset along the street is not measured
-        across = float(e @ _unit(along_axis(loop.z) + math.pi / 2))
-        return across**2 / var > CHI2_1DOF_999
+        return across_street(loop.z, e) ** 2 / var > CHI2_1DOF_999
     return float(e @ e) / var > CHI2_2DOF_999
 
 
@@ -945,9 +953,8 @@ def _detect(
             continue
         z = se2.between(x[cand.j], m.pose)
         if along_only(m, p):
-            u = _unit(along_axis(z))
             cov = loop_cov_j.copy()
-            cov[:2, :2] += p.loop_along_sigma**2 * np.outer(u, u)
+            _free_along(cov, along_axis(z), p.loop_along_sigma)
             new.append(Loop(cand.j, cand.i, z, cov, True))
         else:
             new.append(Loop(cand.j, cand.i, z, loop_cov_j))
