@@ -125,26 +125,21 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{drive.name}: {'identical' if len(same) == 1 else 'DIFFERENT'} results", flush=True)
     if args.reference_seconds > 0 and drives:
         sys.path.insert(0, str(ROOT / "bench"))
-        from paper_reference import PaperSettings, run_paper_method
+        from paper_reference import anchor_line, ratios, run_anchors
 
         from slam_core.io.dataset import open_dataset
 
-        ref = run_paper_method(open_dataset(drives[0]), args.reference_seconds, PaperSettings())
-        rows.append({"reference": ref, "load": load()})
+        refs = run_anchors(open_dataset(drives[0]), args.reference_seconds)
+        rows.append({"reference": refs, "load": load()})
         print(
             f"paper method on the first {args.reference_seconds:g} s of {drives[0].name} "
-            f"(load {load()}): {ref['scans']} scans in {ref['seconds']:.1f} s, "
-            f"{ref['particle_scans_per_second']:.0f} particle-scans/s",
+            f"(load {load()}): {anchor_line(refs)}",
             flush=True,
         )
-        anchor = ref["particle_scans_per_second"]
         for r in rows[:-1]:
-            filt = r["scans"] * r["particles"] / r["engine_s"] / anchor
-            e2e = r["scans"] * r["particles"] / r["wall_s"] / anchor
-            print(
-                f"  {r['drive']} {r['search']}: filter {filt:.0f}x, end to end {e2e:.0f}x "
-                "the paper method"
-            )
+            filt = ratios(r["scans"] * r["particles"] / r["engine_s"], refs)
+            e2e = ratios(r["scans"] * r["particles"] / r["wall_s"], refs)
+            print(f"  {r['drive']} {r['search']}: filter {filt}; end to end {e2e} the paper method")
     if args.json_out:
         args.json_out.write_text(json.dumps(rows, indent=1))
     return 0

@@ -7,8 +7,9 @@ Generates a drive with stereo at about 1 Hz (or takes ``--drive``), starts redis
 uvicorn and the workers (no Docker), uploads the drive, runs the default job, downloads the
 artefacts, and prints the upload, queue, per-stage and total times for each worker count.
 Then the seed paper's method in plain numpy (``bench/paper_reference.py``: 50 particles,
-1 m cells, every 5th scan) on the first ``--reference-seconds`` of the same drive, as the
-ratio anchor (particle-scans per second of the job's SLAM stage over the reference's).
+1 m cells, every 5th scan, written both as the paper's loops and as a vectorized rewrite)
+on the first ``--reference-seconds`` of the same drive, as the ratio anchors
+(particle-scans per second of the job's SLAM stage and filter over the reference's).
 """
 
 from __future__ import annotations
@@ -194,7 +195,7 @@ def main() -> None:
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     parser.add_argument("--reference-seconds", type=float, default=120.0)
     args = parser.parse_args()
-    from paper_reference import PaperSettings, run_paper_method  # beside this script
+    from paper_reference import anchor_line, ratios, run_anchors  # beside this script
 
     from slam_core.io.dataset import open_dataset
     from slam_core.synth import SynthConfig, generate_drive
@@ -204,6 +205,7 @@ def main() -> None:
         began = time.perf_counter()
         generate_drive(drive, args.duration, args.seed, config=SynthConfig(stereo_images=True))
         print(f"generated {drive} in {time.perf_counter() - began:.0f} s", flush=True)
+    results: dict[int, dict[str, Any]] = {}
     with tempfile.TemporaryDirectory(prefix="bench-service-") as tmp:
         stack = Stack(Path(tmp))
         try:
@@ -218,15 +220,21 @@ def main() -> None:
                     r["peak_mb"] = stack.peak_memory_mb()
                     stack.stop_workers()
                     _report(n, r)
+                    results[n] = r
         finally:
             stack.close()
-    ref = run_paper_method(open_dataset(drive), args.reference_seconds, PaperSettings())
+    refs = run_anchors(open_dataset(drive), args.reference_seconds)
     print(
-        f"paper method, plain numpy, first {args.reference_seconds:.0f} s: {ref['scans']} scans "
-        f"x 50 particles in {ref['seconds']:.1f} s = {ref['particle_scans_per_second']:.0f} "
-        "particle-scans/s",
+        f"paper method, plain numpy, 50 particles, first {args.reference_seconds:.0f} s: "
+        f"{anchor_line(refs)}",
         flush=True,
     )
+    for n, r in results.items():
+        rate = r["scans"] * r["particles"]
+        print(
+            f"  {n} worker(s): SLAM stage {ratios(rate / r['stage_wall_s']['slam'], refs)}; "
+            f"filter {ratios(rate / r['timings']['engine'], refs)}"
+        )
     print(f"load: {Path('/proc/loadavg').read_text().split()[:3]}")
 
 

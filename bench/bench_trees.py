@@ -10,8 +10,9 @@ time, the stage timings of ``summary.json``, a hash of the trajectory and the ma
 trees take turns in a rotating order, so a change of load hits each alike; the load
 average is printed beside each run. A tree's first run compiles its numba kernels (the
 cache lives beside the sources): warm each tree once before timing it. With
-``--reference-seconds`` the paper's method in plain numpy (``paper_reference.py``) is
-timed last on the first seconds of the first drive, as the ratio anchor.
+``--reference-seconds`` the paper's method in plain numpy (``paper_reference.py``, written
+both ways: the paper's loops and the vectorized rewrite) is timed last on the first seconds
+of the first drive, as the ratio anchors.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from typing import Any
 
 from bench_search import CHILD
 from child import run_json_child
-from paper_reference import PaperSettings, run_paper_method
+from paper_reference import anchor_line, ratios, run_anchors
 
 
 def run_tree(tree: Path, drive: Path) -> dict[str, Any]:
@@ -71,15 +72,13 @@ def main(argv: list[str] | None = None) -> int:
         from slam_core.io.dataset import open_dataset
 
         before = load()
-        ref = run_paper_method(open_dataset(args.drive[0]), args.reference_seconds, PaperSettings())
-        rows.append({"reference": ref, "load": before})
-        anchor = ref["particle_scans_per_second"]
-        print(f"paper method (load {before}): {anchor:.0f} particle-scans/s", flush=True)
+        refs = run_anchors(open_dataset(args.drive[0]), args.reference_seconds)
+        rows.append({"reference": refs, "load": before})
+        print(f"paper method (load {before}): {anchor_line(refs)}", flush=True)
         for r in rows[:-1]:
-            e2e = r["scans"] * r["particles"] / r["wall_s"] / anchor
-            filt = r["scans"] * r["particles"] / r["engine_s"] / anchor
-            print(f"  {r['drive']} rep {r['rep']} {r['tree']}: {e2e:.0f}x end to end, "
-                  f"{filt:.0f}x filter")  # fmt: skip
+            e2e = ratios(r["scans"] * r["particles"] / r["wall_s"], refs)
+            filt = ratios(r["scans"] * r["particles"] / r["engine_s"], refs)
+            print(f"  {r['drive']} rep {r['rep']} {r['tree']}: end to end {e2e}; filter {filt}")
     if args.json_out:
         args.json_out.write_text(json.dumps(rows, indent=1))
     return 0
