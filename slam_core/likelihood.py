@@ -193,6 +193,27 @@ def _correlate_one(
     best_offset[n, 0] = bb - k
     best_offset[n, 1] = ba - k
     best_offset[n, 2] = bj
+    refined[n, 0], refined[n, 1], refined[n, 2] = refine_peak(
+        sc, bj, ba, bb, top, k, resolution, yaw_offsets, yaw_neighbours
+    )
+
+
+@njit(cache=True, nogil=True, inline="always")
+def refine_peak(
+    sc: np.ndarray,
+    bj: int,
+    ba: int,
+    bb: int,
+    top: float,
+    k: int,
+    resolution: float,
+    yaw_offsets: np.ndarray,
+    yaw_neighbours: np.ndarray,
+) -> tuple[float, float, float]:
+    """The peak ``top`` at (yaw ``bj``, row ``ba``, column ``bb``) of the score volume ``sc``
+    (Y, 2k+1, 2k+1) as an offset below the grid: (dx m, dy m, dyaw rad), each part moved
+    by the vertex of a parabola through its two neighbours along x, y and yaw."""
+    width = 2 * k + 1
     dx = 0.0
     if 0 < bb < width - 1:
         dx = _vertex(sc[bj, ba, bb - 1], top, sc[bj, ba, bb + 1])
@@ -205,9 +226,7 @@ def _correlate_one(
     if lo >= 0 and hi >= 0:
         step = 0.5 * (yaw_offsets[hi] - yaw_offsets[lo])
         dyaw = _vertex(sc[lo, ba, bb], top, sc[hi, ba, bb]) * step
-    refined[n, 0] = (bb - k + dx) * resolution
-    refined[n, 1] = (ba - k + dy) * resolution
-    refined[n, 2] = yaw_offsets[bj] + dyaw
+    return (bb - k + dx) * resolution, (ba - k + dy) * resolution, yaw_offsets[bj] + dyaw
 
 
 @njit(cache=True, parallel=True, nogil=True)

@@ -59,8 +59,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from slam_core import match_pruned, se2
 from slam_core import posegraph as pg
-from slam_core import se2
 from slam_core.errors import GeometryError
 from slam_core.lidar_scale import LidarScale, LidarScaleParams, lidar_scale
 from slam_core.likelihood import FieldWindow
@@ -524,6 +524,7 @@ class Submaps:
     ) -> None:
         self.scans, self.dist, self.p, self.keep = scans, dist, params, keep
         self._cache: OrderedDict[int, tuple[FieldWindow, FieldWindow] | None] = OrderedDict()
+        self._dilated: dict[int, np.ndarray] = {}  # of the cached coarse fields
 
     def centre(self, j: int) -> int:
         """The submap used for candidate ``j``: the one centred on the keyframe at the
@@ -551,8 +552,18 @@ class Submaps:
             out = (field_of(coarse, p.coarse_sigma, pad_c), field_of(fine, p.fine_sigma, pad_f))
         self._cache[c] = out
         if len(self._cache) > self.keep:
-            self._cache.popitem(last=False)
+            gone, _ = self._cache.popitem(last=False)
+            self._dilated.pop(gone, None)
         return out
+
+    def dilated(self, c: int) -> np.ndarray:
+        """The coarse field of ``fields(c)`` (just fetched, not None) max-dilated for the
+        pruned coarse search."""
+        if c not in self._dilated:
+            window = self._cache[c]
+            assert window is not None
+            self._dilated[c] = match_pruned.dilate(window[0].field, match_pruned.BLOCK)
+        return self._dilated[c]
 
 
 def loop_candidates(
@@ -931,7 +942,7 @@ def _detect(
     query order, matched on ``p.threads`` threads, verified in that order (the same loops
     and counts whatever the threads)."""
     plan = _candidates(x, points, dist, to_anchor, queries, submaps, tested, stats, p)
-    runs = np.array_split(np.arange(len(plan)), max(1, min(p.threads, len(plan))))
+    runs = submap_runs([cand.c for cand in plan], p.threads)
     if len(runs) > 1:
         with ThreadPoolExecutor(len(runs)) as pool:
             parts = list(
@@ -939,11 +950,15 @@ def _detect(
             )
     else:
         parts = [_matches(plan, run, x, points, dist, submaps, p) for run in runs]
+    matches: list[Match | None] = [None] * len(plan)
+    for run, part in zip(runs, parts, strict=True):
+        for n, m in zip(run.tolist(), part, strict=True):
+            matches[n] = m
     loop_cov_j = np.diag(
         [p.loop_sigma_xy**2, p.loop_sigma_xy**2, math.radians(p.loop_sigma_yaw_deg) ** 2]
     )
     new: list[Loop] = []
-    for cand, m in zip(plan, [m for part in parts for m in part], strict=True):
+    for cand, m in zip(plan, matches, strict=True):
         if m is None:
             continue
         stats.matched += 1
@@ -996,6 +1011,21 @@ def _candidates(
     return plan
 
 
+def submap_runs(centres: Sequence[int], threads: int) -> list[np.ndarray]:
+    """The candidates' indices split into at most ``threads`` runs, each submap's
+    candidates together in one run (in their order) so that each submap's fields are built
+    once: the submaps in order of first use, each to the run with the fewest candidates so
+    far (the lowest on ties). Each match depends on its candidate alone, so the split
+    changes the time, never a result."""
+    groups: dict[int, list[int]] = {}
+    for n, c in enumerate(centres):
+        groups.setdefault(c, []).append(n)
+    runs: list[list[int]] = [[] for _ in range(max(1, min(threads, len(groups))))]
+    for members in groups.values():
+        min(runs, key=len).extend(members)
+    return [np.array(r, dtype=np.int64) for r in runs if r] or [np.zeros(0, np.int64)]
+
+
 def _matches(
     plan: Sequence[_Candidate],
     run: np.ndarray,
@@ -1005,9 +1035,9 @@ def _matches(
     submaps: Submaps,
     p: BackendParams,
 ) -> list[Match | None]:
-    """The matches of the candidates ``plan[run]`` (a contiguous run: its submaps are
-    mostly the same few, kept in a cache of its own); ``None`` where the submap or the
-    query cloud is too small."""
+    """The matches of the candidates ``plan[run]`` (``submap_runs``: each submap's
+    candidates one after the other, its fields kept in a cache of the run's own); ``None``
+    where the submap or the query cloud is too small."""
     mine = Submaps(submaps.scans, submaps.dist, p, submaps.keep)
     fine_search = Search(
         p.fine_resolution, p.fine_sigma, p.fine_search, p.fine_search_yaw_deg, p.fine_yaw_step_deg
@@ -1036,6 +1066,8 @@ def _matches(
                 cloud,
                 p.exclusion,
                 math.radians(p.exclusion_yaw_deg),
+                p.max_second,
+                mine.dilated(cand.c),
             )
         )
     return out

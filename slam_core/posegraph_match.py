@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from slam_core import fpmath, kernels, likelihood
+from slam_core import fpmath, kernels, likelihood, match_pruned
 from slam_core.grid import TiledGrid
 from slam_core.se2 import compose
 
@@ -203,6 +203,43 @@ def correlate(
     return particle[0] + refined[0], float(best_score[0]), scores[0], yaw
 
 
+def correlate_coarse(
+    window: likelihood.FieldWindow,
+    search: Search,
+    guess: np.ndarray,
+    points: np.ndarray,
+    keep: float,
+    dilated: np.ndarray | None = None,
+) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
+    """``correlate`` by branch and bound (``match_pruned``): the same pose and score; the
+    volume exact wherever it could exceed ``keep`` x the best and ``-inf`` elsewhere, which
+    is all ``second_best`` and ``second_best_across`` need to be compared with ``keep``.
+    ``dilated``: ``match_pruned.dilate(window.field, BLOCK)`` if the caller keeps it."""
+    res = search.resolution
+    k = max(1, int(np.ceil(search.xy / res)))
+    yaw = yaw_table(search.yaw_deg, search.yaw_step_deg)
+    width = 2 * k + 1
+    guess = np.asarray(guess, dtype=np.float64)
+    scores = np.empty((yaw.shape[0], width, width))
+    refined = np.zeros(3)
+    best = match_pruned.correlate_pruned(
+        guess,
+        np.ascontiguousarray(points, dtype=np.float64),
+        yaw,
+        likelihood.yaw_neighbours(yaw),
+        k,
+        res,
+        window.field,
+        match_pruned.dilate(window.field, match_pruned.BLOCK) if dilated is None else dilated,
+        window.ix0,
+        window.iy0,
+        keep,
+        scores,
+        refined,
+    )
+    return guess + refined, float(best), scores, yaw
+
+
 def second_best(
     volume: np.ndarray, yaw: np.ndarray, resolution: float, excl: float, excl_yaw: float
 ) -> float:
@@ -322,10 +359,21 @@ def match(
     points: np.ndarray,
     exclusion: float,
     exclusion_yaw: float,
+    keep: float | None = None,
+    dilated: np.ndarray | None = None,
 ) -> Match:
-    """Coarse wide search on ``coarse`` then a fine one on ``fine`` around its best."""
+    """Coarse wide search on ``coarse`` then a fine one on ``fine`` around its best. With
+    ``keep`` (the ambiguity threshold the match's ``second`` and ``second_across`` are
+    compared with) the coarse search prunes by branch and bound: the same pose and score,
+    and the same side of ``keep`` for both ratios (below it they may be lower); ``dilated``
+    is the coarse field's dilation if the caller keeps one (``correlate_coarse``)."""
     n = points.shape[0]
-    pose_c, best_c, vol, yaw = correlate(coarse, coarse_search, guess, points)
+    if keep is None:
+        pose_c, best_c, vol, yaw = correlate(coarse, coarse_search, guess, points)
+    else:
+        pose_c, best_c, vol, yaw = correlate_coarse(
+            coarse, coarse_search, guess, points, keep, dilated
+        )
     second = second_best(vol, yaw, coarse_search.resolution, exclusion, exclusion_yaw)
     across = second_best_across(
         vol, yaw, coarse_search.resolution, exclusion, exclusion_yaw, float(guess[2])

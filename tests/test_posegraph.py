@@ -11,6 +11,7 @@ import pytest
 from shared_paths import CARMEN
 
 from slam_core import lidar_scale as ls
+from slam_core import match_pruned as mp
 from slam_core import posegraph as pg
 from slam_core import posegraph_bias as pb
 from slam_core import posegraph_loops as pl
@@ -723,3 +724,85 @@ def test_opposite_pass_loop_to_the_next_parked_car_disagrees_with_the_odometry()
     assert not pl.odometry_disagrees(same, odometry, dist, p)
     off = dataclasses.replace(p, loop_opposite_odo_q_xy=0.0)
     assert not pl.odometry_disagrees(pl.Loop(10, n, along, cov), odometry, dist, off)
+
+
+def _coarse_scene(walls: np.ndarray, route: np.ndarray) -> tuple[pm.KeyframeScans, object]:
+    scans = pm.KeyframeScans(route, [_scan(q, walls) for q in route], np.zeros(2))
+    return scans, pm.field_of(pm.build_grid(scans, 0.4), 0.6, 30)
+
+
+def test_pruned_coarse_search_answers_as_the_exhaustive_one() -> None:
+    """Branch and bound (``match_pruned``) gives the exhaustive search's pose and score to
+    the bit, the same scores wherever it scores, and the same side of ``keep`` for both
+    ambiguity ratios, on a street of blank facades (ambiguous along it), facades every 4 m
+    (ambiguous across) and a lattice; and it leaves most of the volume unscored."""
+    street = np.array([[-60.0, -8.0, 260.0, -8.0], [-60.0, 8.0, 260.0, 8.0]])
+    rows = np.array([[-60.0, y, 260.0, y] for y in np.arange(-10.0, 10.1, 4.0)])
+    line = _route([(0.0, 0.0), (100.0, 0.0)])
+    scenes = [
+        (street, line, np.array([50.0, 1.0, 0.02])),
+        (rows, line, np.array([50.0, 1.0, 0.02])),
+    ]
+    scenes.append((_lattice(), _route([(25.0, 25.0), (45.0, 25.0)]), np.array([30.0, 26.0, 0.3])))
+    rng = np.random.default_rng(5)
+    excl, excl_yaw, keep = 2.0, np.deg2rad(4.0), 0.8
+    pruned_share = []
+    decisions = set()
+    for walls, route, truth in scenes:
+        _, window = _coarse_scene(walls, route)
+        points = _scan(truth, walls)
+        for _ in range(4):
+            guess = truth + np.array([*rng.uniform(-1.5, 1.5, 2), np.deg2rad(rng.uniform(-3, 3))])
+            search = pm.Search(0.4, 0.6, float(rng.uniform(2.0, 5.0)), 6.0, 1.0)
+            pe, be, ve, ye = pm.correlate(window, search, guess, points)
+            pp, bp, vp, yp = pm.correlate_coarse(window, search, guess, points, keep)
+            assert np.array_equal(pe, pp) and be == bp and np.array_equal(ye, yp)
+            scored = np.isfinite(vp)
+            assert np.array_equal(ve[scored], vp[scored])
+            pruned_share.append(1.0 - scored.mean())
+            for name, args in (("second", ()), ("across", (float(guess[2]),))):
+                fn = pm.second_best if name == "second" else pm.second_best_across
+                exact = fn(ve, ye, 0.4, excl, excl_yaw, *args) / be
+                pruned = fn(vp, yp, 0.4, excl, excl_yaw, *args) / bp
+                assert (exact > keep) == (pruned > keep)
+                assert exact <= keep or exact == pruned
+                decisions.add((name, bool(exact > keep)))
+    assert len(decisions) == 4  # both ratios seen on both sides of keep
+    assert np.median(pruned_share) > 0.5
+
+
+def test_the_back_end_match_is_the_same_pruned_or_not() -> None:
+    walls = np.array([[-60.0, -8.0, 260.0, -8.0], [-60.0, 8.0, 260.0, 8.0]])
+    scans, coarse = _coarse_scene(walls, _route([(0.0, 0.0), (100.0, 0.0)]))
+    fine = pm.field_of(pm.build_grid(scans, 0.2), 0.4, 10)
+    truth = np.array([50.0, 1.0, 0.02])
+    guess = truth + np.array([1.6, -0.8, np.deg2rad(2.0)])
+    args = (pm.Search(0.4, 0.6, 5.0, 6.0, 1.0), pm.Search(0.2, 0.4, 0.6, 1.5, 0.25), guess)
+    rest = (_scan(truth, walls), 2.0, np.deg2rad(4.0))
+    a = pm.match(coarse, fine, *args, *rest)
+    b = pm.match(coarse, fine, *args, *rest, 0.8, mp.dilate(coarse.field, mp.BLOCK))
+    assert np.array_equal(a.pose, b.pose) and a.score == b.score and a.second == b.second
+    assert a.second > 0.8 >= a.second_across and b.second_across <= 0.8
+
+
+def test_dilation_is_the_block_maximum() -> None:
+    field = np.random.default_rng(6).random((23, 31)).astype(np.float32)
+    out = mp.dilate(field, 3)
+    for r in range(23):
+        for c in range(31):
+            assert out[r, c] == field[r : r + 4, c : c + 4].max()
+
+
+def test_submap_runs_keep_each_submap_on_one_thread() -> None:
+    centres = [7, 7, 3, 9, 3, 7, 1, 9, 9, 2]
+    runs = pl.submap_runs(centres, 2)
+    assert sorted(np.concatenate(runs).tolist()) == list(range(len(centres)))
+    owner = {c: k for k, run in enumerate(runs) for c in (centres[n] for n in run.tolist())}
+    for k, run in enumerate(runs):
+        assert all(owner[centres[n]] == k for n in run.tolist())
+        assert all(
+            np.diff([n for n in run.tolist() if centres[n] == c]).min(initial=1) > 0 for c in owner
+        )
+    assert abs(len(runs[0]) - len(runs[1])) <= 3
+    assert [r.tolist() for r in pl.submap_runs(centres, 1)] == [[0, 1, 5, 2, 4, 3, 7, 8, 6, 9]]
+    assert [r.tolist() for r in pl.submap_runs([], 2)] == [[]]
