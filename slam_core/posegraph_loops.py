@@ -515,16 +515,20 @@ class LoopStats:
         }
 
 
+# a submap's coarse and fine likelihood fields, and the coarse one max-dilated for the
+# pruned coarse search (``match_pruned.dilate``)
+SubmapFields = tuple[FieldWindow, FieldWindow, np.ndarray]
+
+
 class Submaps:
-    """Likelihood fields (coarse, fine) of submaps around keyframes, built on demand and
-    kept for the few most recent (queries along a revisit hit the same ones)."""
+    """Likelihood fields (coarse, fine, coarse dilated) of submaps around keyframes, built
+    on demand and kept for the few most recent (queries along a revisit hit the same ones)."""
 
     def __init__(
         self, scans: KeyframeScans, dist: np.ndarray, params: BackendParams, keep: int = 12
     ) -> None:
         self.scans, self.dist, self.p, self.keep = scans, dist, params, keep
-        self._cache: OrderedDict[int, tuple[FieldWindow, FieldWindow] | None] = OrderedDict()
-        self._dilated: dict[int, np.ndarray] = {}  # of the cached coarse fields
+        self._cache: OrderedDict[int, SubmapFields | None] = OrderedDict()
 
     def centre(self, j: int) -> int:
         """The submap used for candidate ``j``: the one centred on the keyframe at the
@@ -533,7 +537,7 @@ class Submaps:
         target = round(self.dist[j] / step) * step
         return int(np.clip(np.searchsorted(self.dist, target), 0, self.dist.shape[0] - 1))
 
-    def fields(self, c: int) -> tuple[FieldWindow, FieldWindow] | None:
+    def fields(self, c: int) -> SubmapFields | None:
         if c in self._cache:
             self._cache.move_to_end(c)
             return self._cache[c]
@@ -549,21 +553,16 @@ class Submaps:
             pad_f = int(math.ceil(p.fine_search / p.fine_resolution)) + 3
             coarse = build_grid(self.scans, p.coarse_resolution, nodes, p.map_model)
             fine = build_grid(self.scans, p.fine_resolution, nodes, p.map_model)
-            out = (field_of(coarse, p.coarse_sigma, pad_c), field_of(fine, p.fine_sigma, pad_f))
+            window = field_of(coarse, p.coarse_sigma, pad_c)
+            out = (
+                window,
+                field_of(fine, p.fine_sigma, pad_f),
+                match_pruned.dilate(window.field, match_pruned.BLOCK),
+            )
         self._cache[c] = out
         if len(self._cache) > self.keep:
-            gone, _ = self._cache.popitem(last=False)
-            self._dilated.pop(gone, None)
+            self._cache.popitem(last=False)
         return out
-
-    def dilated(self, c: int) -> np.ndarray:
-        """The coarse field of ``fields(c)`` (just fetched, not None) max-dilated for the
-        pruned coarse search."""
-        if c not in self._dilated:
-            window = self._cache[c]
-            assert window is not None
-            self._dilated[c] = match_pruned.dilate(window[0].field, match_pruned.BLOCK)
-        return self._dilated[c]
 
 
 def loop_candidates(
@@ -1067,7 +1066,7 @@ def _matches(
                 p.exclusion,
                 math.radians(p.exclusion_yaw_deg),
                 p.max_second,
-                mine.dilated(cand.c),
+                fields[2],
             )
         )
     return out

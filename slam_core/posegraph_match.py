@@ -162,6 +162,12 @@ def yaw_table(half_deg: float, step_deg: float) -> np.ndarray:
     return np.deg2rad(np.array(vals))
 
 
+def search_grid(search: Search) -> tuple[int, np.ndarray]:
+    """The search's half width in whole cells (at least 1) and its yaw offsets (rad)."""
+    k = max(1, int(np.ceil(search.xy / search.resolution)))
+    return k, yaw_table(search.yaw_deg, search.yaw_step_deg)
+
+
 def correlate(
     window: likelihood.FieldWindow,
     search: Search,
@@ -173,8 +179,7 @@ def correlate(
     refined pose, its score (sum of field values over the points), the (Y, W, W) score
     volume (rows: y offset, columns: x offset) and the (Y,) yaw offsets (rad)."""
     res = search.resolution
-    k = max(1, int(np.ceil(search.xy / res)))
-    yaw = yaw_table(search.yaw_deg, search.yaw_step_deg)
+    k, yaw = search_grid(search)
     width = 2 * k + 1
     particle = np.asarray(guess, dtype=np.float64).reshape(1, 3).copy()
     scores = np.zeros((1, yaw.shape[0], width, width))
@@ -216,8 +221,7 @@ def correlate_coarse(
     is all ``second_best`` and ``second_best_across`` need to be compared with ``keep``.
     ``dilated``: ``match_pruned.dilate(window.field, BLOCK)`` if the caller keeps it."""
     res = search.resolution
-    k = max(1, int(np.ceil(search.xy / res)))
-    yaw = yaw_table(search.yaw_deg, search.yaw_step_deg)
+    k, yaw = search_grid(search)
     width = 2 * k + 1
     guess = np.asarray(guess, dtype=np.float64)
     scores = np.empty((yaw.shape[0], width, width))
