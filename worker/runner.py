@@ -168,7 +168,7 @@ def _send(ctx: WorkerContext, job_id: str, steps: list[tuple[str, int]]) -> None
         ctx.jobs.raise_counter(job_id, "enqueued_step", max(s for _, s in steps))
 
 
-def _successors(ctx: WorkerContext, job: dict[str, Any]) -> tuple[list[tuple[str, int]], int]:
+def due_steps(ctx: WorkerContext, job: dict[str, Any]) -> tuple[list[tuple[str, int]], int]:
     """The steps that are due now and the highest step number of the whole due set (what
     ``enqueued_step`` reaches once they were all sent)."""
     stage, done = job["stage"] or job["stages"][0], int(job["steps_done"])
@@ -181,7 +181,7 @@ def _successors(ctx: WorkerContext, job: dict[str, Any]) -> tuple[list[tuple[str
 
 def _duplicate(ctx: WorkerContext, job: dict[str, Any]) -> tuple[str, list[tuple[str, int]]]:
     """A step already committed: re-send the successors if they may never have gone out."""
-    due, last = _successors(ctx, job)
+    due, last = due_steps(ctx, job)
     if int(job["enqueued_step"]) < last:
         return "duplicate-resent", due
     return "duplicate", []
@@ -308,7 +308,7 @@ def _advance_locked(
     if latest["cancel_requested"]:
         _cancel(ctx, latest)
         return "canceled", []
-    return "advanced", _successors(ctx, latest)[0]
+    return "advanced", due_steps(ctx, latest)[0]
 
 
 def _step_fields(
@@ -394,7 +394,7 @@ def _part_locked(
     if part in jobs.parts_done(job_id):
         # Only a redelivery or the sweeper sends a done part again: a message of another
         # part may have been lost, so re-send those neither done nor running.
-        due, _ = _successors(ctx, job)
+        due, _ = due_steps(ctx, job)
         lost = [(s, n) for s, n in due if not jobs.is_locked(part_lock_id(job_id, n))]
         return ("duplicate-resent", lost) if lost else ("duplicate", [])
 

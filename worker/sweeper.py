@@ -9,8 +9,12 @@ only after the broker's visibility timeout (10 minutes). The sweeper does not wa
   lock TTL plus one sweep interval of the death.
 - unsent: the last step was committed but its successor never sent (the holder died
   between release and send; ``enqueued_step < steps_done``). Sent again.
-- stalled: unchanged for ``stall_after_s`` and unlocked (a message popped by a worker
-  killed before it recorded it as unacknowledged). Sent again.
+- lost: sent, unlocked, and its message neither queued nor taken by a worker, in two
+  sweeps at least one sweep interval apart (kombu's Redis transport pops a message before
+  it records it as taken: a broker restart or a worker killed in between drops it, and no
+  visibility timeout brings it back). Sent again within two sweep intervals.
+- stalled: unchanged for ``stall_after_s`` and unlocked (a last resort: the broker could
+  not be read). Sent again.
 
 A needless re-send is harmless: the step runner drops duplicates (exactly-once steps).
 """
@@ -19,15 +23,20 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from datetime import UTC, datetime
 from typing import Any
 
+from redis.typing import EncodableT, FieldT
+
 from service.jobs_store import TERMINAL_STATES, JobState
-from worker.runner import WorkerContext, in_fan_out, part_lock_id
+from worker.runner import WorkerContext, due_steps, in_fan_out, part_lock_id
 
 log = logging.getLogger(__name__)
 
 SWEEP_LOCK = "slam:sweeper:lock"
+# (job id, step) -> when a sweep first found that sent step's message missing
+MISSING = "slam:sweeper:missing"
 
 
 def _orphaned_part(ctx: WorkerContext, job: dict[str, Any]) -> int | None:
@@ -60,23 +69,73 @@ def _why_resend(ctx: WorkerContext, job: dict[str, Any], stall_after_s: float) -
     return None
 
 
+def _unaccounted(ctx: WorkerContext, job: dict[str, Any]) -> list[tuple[str, int]]:
+    """The job's due steps that were sent and are not running (unlocked): each must have
+    a message in the broker."""
+    due, last = due_steps(ctx, job)
+    if int(job["enqueued_step"]) < last:
+        return []  # not all sent yet: the "never sent" rule's case
+    if in_fan_out(job):
+        return [(s, n) for s, n in due if not ctx.jobs.is_locked(part_lock_id(job["id"], n))]
+    return [] if ctx.jobs.is_locked(job["id"]) else due
+
+
+def _lost(ctx: WorkerContext, jobs: list[dict[str, Any]]) -> dict[str, list[tuple[str, int]]]:
+    """Per job, its sent steps whose messages the broker has not held for at least one
+    sweep interval (found missing then and now; a message between a worker's pop and its
+    record is missing for microseconds)."""
+    held = ctx.queue.steps_in_broker()
+    if held is None:
+        return {}
+    now = time.time()
+    seen = {k: float(v) for k, v in ctx.jobs.r.hgetall(MISSING).items()}
+    missing: dict[FieldT, EncodableT] = {}  # what the hash holds after this sweep
+    lost: dict[str, list[tuple[str, int]]] = {}
+    for job in jobs:
+        for stage, step in _unaccounted(ctx, job):
+            if (job["id"], step) in held:
+                continue
+            key = f"{job['id']}:{step}"
+            since = missing[key] = seen.get(key, now)
+            if now - since >= ctx.settings.sweep_interval_s:
+                lost.setdefault(job["id"], []).append((stage, step))
+                del missing[key]  # re-sent now; missing again later counts afresh
+    pipe = ctx.jobs.r.pipeline()
+    pipe.delete(MISSING)
+    if missing:
+        pipe.hset(MISSING, mapping=missing)
+    pipe.execute()
+    return lost
+
+
 def sweep_stalled(ctx: WorkerContext, stall_after_s: float) -> list[str]:
-    """Send the due step of every orphaned, unsent or stalled active job; returns their ids."""
-    resent = []
+    """Send the due step of every orphaned, unsent, lost or stalled active job; returns
+    their ids."""
+    jobs = []
     for job_id in ctx.jobs.active_ids():
         job = ctx.jobs.get(job_id)
         if job is None or JobState(job["state"]) in TERMINAL_STATES:
             ctx.jobs.forget_active(job_id)
             continue
+        jobs.append(job)
+    lost = _lost(ctx, jobs) if jobs else {}
+    resent = []
+    for job in jobs:
+        job_id = job["id"]
         why = _why_resend(ctx, job, stall_after_s)
+        step = int(job["steps_done"])
+        sends = [(job["stage"] or job["stages"][0], step)]
+        if why is None and job_id in lost:
+            why, sends = "its step's message was lost from the broker", lost[job_id]
         if why is None:
             continue
-        step = int(job["steps_done"])
-        stage = job["stage"] or job["stages"][0]
         ctx.jobs.update(job_id)  # touch: at most one stall re-send per stall period
-        ctx.queue.send_step(stage, job_id, step)
-        ctx.jobs.raise_counter(job_id, "enqueued_step", step)
-        log.warning("job %s: %s; step %s sent again", job_id, why, step)
+        for stage, n in sends:
+            ctx.queue.send_step(stage, job_id, n)
+        ctx.jobs.raise_counter(job_id, "enqueued_step", max(n for _, n in sends))
+        log.warning(
+            "job %s: %s; step %s sent again", job_id, why, ", ".join(str(n) for _, n in sends)
+        )
         resent.append(job_id)
     return resent
 

@@ -6,6 +6,7 @@ are the ones a deployment gets:
 
 - a whole worker killed mid-job: another worker carries the job on within 60 s (not the
   600 s visibility timeout), to artefacts byte-identical to an uninterrupted run;
+- a step's message lost from the broker: sent again within seconds, same artefacts;
 - the API killed while a part streams: the upload's lock dies with it within its TTL;
 - Redis down: calls fail within 2 s with 503 and ``Retry-After``.
 """
@@ -83,6 +84,16 @@ def reference(drive: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str
     return files
 
 
+def _artefacts(out: Path) -> dict[str, str]:
+    """SHA-256 of a downloaded job's files and frames (summary.json holds timings)."""
+    got = {p.name: sha256_file(p) for p in out.iterdir() if p.is_file()}
+    got.pop("summary.json")
+    with zipfile.ZipFile(out / "frames.zip") as zf:
+        got.update({f"frames/{n}": hashlib.sha256(zf.read(n)).hexdigest() for n in zf.namelist()})
+    got.pop("frames.zip")
+    return got
+
+
 def _job(client: SlamClient, job_id: str) -> dict[str, Any]:
     return client.job(job_id)
 
@@ -108,17 +119,42 @@ def test_killed_worker_job_resumes_within_60_s_with_defaults(
         job = client.wait(job_id, poll_s=0.5, timeout_s=300)
         assert job["state"] == "succeeded", job["error"]
         client.download(job_id, tmp_path)
-    got = {p.name: sha256_file(p) for p in tmp_path.iterdir() if p.is_file()}
-    got.pop("summary.json")
-    with zipfile.ZipFile(tmp_path / "frames.zip") as zf:
-        got.update({f"frames/{n}": hashlib.sha256(zf.read(n)).hexdigest() for n in zf.namelist()})
-    got.pop("frames.zip")
-    assert got == reference
+    assert _artefacts(tmp_path) == reference
     r = redis.Redis.from_url(stack["redis"].url, decode_responses=True)
     log = [json.loads(x) for x in r.lrange(f"slam:job:{job_id}:chunks", 0, -1)]
     r.close()
     steps = Counter(entry["step"] for entry in log)
     assert all(n == 1 for n in steps.values()), steps
+
+
+def test_a_step_lost_from_the_broker_runs_within_60_s_with_defaults(
+    stack: dict[str, Any], drive: Path, reference: dict[str, str], tmp_path: Path
+) -> None:
+    """A step's message popped and never recorded as taken (a broker restart between a
+    worker's BRPOP and its record, which kombu's Redis transport allows): no redelivery
+    or visibility timeout brings it back; the sweeper finds the sent step missing from the
+    broker and sends it again within two sweep intervals (not the 900 s stall period)."""
+    for worker in stack["workers"]:
+        worker.stop()
+    stack["workers"].clear()
+    api: ApiServer = stack["api"]
+    queue = stack["env"]["SLAM_QUEUE_NAME"]
+    r = redis.Redis.from_url(stack["redis"].url, decode_responses=True)
+    with SlamClient(api.url, KEYS["alice"]) as client:
+        dataset = client.upload(drive, name="lost")
+        job_id = str(client.create_job(str(dataset["id"]), JOB_PARAMS)["id"])
+        assert r.llen(queue) == 1
+        assert r.delete(queue) == 1  # step 0's message is gone, no worker ever saw it
+        lost = time.monotonic()
+        _worker(stack, "third")
+        job = client.wait(job_id, poll_s=0.5, timeout_s=180)
+        ran_s = time.monotonic() - lost
+        print(f"defaults: a job whose step message was lost succeeded {ran_s:.1f} s later")
+        assert job["state"] == "succeeded", job["error"]
+        assert ran_s < 60
+        client.download(job_id, tmp_path)
+    r.close()
+    assert _artefacts(tmp_path) == reference
 
 
 def test_upload_lock_dies_with_a_killed_api(stack: dict[str, Any]) -> None:

@@ -23,11 +23,18 @@ from worker.runner import LockBusy, WorkerContext, advance_job
 
 
 class RecordingQueue(TaskQueue):
+    """Records what is sent; the broker holds every step sent until a test drops it."""
+
     def __init__(self) -> None:
         self.sent: list[tuple[str, str, int]] = []
+        self.broker: set[tuple[str, int]] = set()
 
     def send_step(self, stage: str, job_id: str, step: int, countdown: float | None = None) -> None:
         self.sent.append((stage, job_id, step))
+        self.broker.add((job_id, step))
+
+    def steps_in_broker(self) -> set[tuple[str, int]] | None:
+        return set(self.broker)
 
 
 @pytest.fixture
@@ -208,6 +215,65 @@ def test_sweeper_resends_the_step_of_a_stalled_job_only(
     assert job["id"] not in ctx.jobs.active_ids()
 
 
+def test_sweeper_resends_a_step_lost_from_the_broker_within_a_sweep_interval(
+    ctx: WorkerContext, job: dict[str, Any]
+) -> None:
+    """Sent, not running, and neither queued nor taken (a broker restart between a
+    worker's pop and its record): re-sent once it was missing for a sweep interval, long
+    before the stall period."""
+    import time
+
+    from worker.sweeper import sweep_stalled
+
+    assert isinstance(ctx.queue, RecordingQueue)
+    ctx.settings.sweep_interval_s = 0.3
+    assert advance_job(ctx, job["id"], 0) == "advanced"
+    _sent(ctx).clear()
+    ctx.queue.broker.discard((job["id"], 1))  # step 1's message lost
+    assert job["id"] not in sweep_stalled(ctx, stall_after_s=600)  # seen missing once
+    token = ctx.jobs.acquire_lock(job["id"], 5.0)
+    assert token is not None
+    time.sleep(0.35)
+    assert job["id"] not in sweep_stalled(ctx, stall_after_s=600)  # locked: it is running
+    ctx.jobs.release_lock(job["id"], token)
+    assert job["id"] not in sweep_stalled(ctx, stall_after_s=600)  # missing afresh
+    time.sleep(0.35)
+    assert job["id"] in sweep_stalled(ctx, stall_after_s=600)
+    assert [m for m in _sent(ctx) if m[1] == job["id"]] == [("slam", job["id"], 1)]
+    assert job["id"] not in sweep_stalled(ctx, stall_after_s=600)  # held again
+    final = _run_all(ctx, job["id"], 1)
+    assert final["state"] == "succeeded"
+    # a queued message is not lost, however long it waits
+    other = ctx.jobs.create(owner="t", dataset_id="ds_runner", params={}, chunk_scans=400)
+    ctx.queue.send_step("slam", other["id"], 0)
+    time.sleep(0.35)
+    assert other["id"] not in sweep_stalled(ctx, stall_after_s=600)
+    assert other["id"] not in sweep_stalled(ctx, stall_after_s=600)
+    ctx.jobs.update(other["id"], state="canceled")
+
+
+def test_steps_in_broker_reads_the_queue_and_the_taken_messages(redis_server: RedisServer) -> None:
+    """The real broker: a step is held while queued and while taken and not acknowledged;
+    an acknowledged one and a webhook message are not steps held."""
+    queue = TaskQueue.from_settings(Settings(redis_url=redis_server.url, queue_name="held"))
+    try:
+        assert queue.steps_in_broker() == set()
+        queue.send_step("slam", "job_a", 3)
+        queue.send_step("texture", "job_a", 5, countdown=30.0)
+        queue.send_webhook("job_b", 1)
+        assert queue.steps_in_broker() == {("job_a", 3), ("job_a", 5)}
+        with queue.app.connection_for_read() as conn:
+            taken = conn.SimpleQueue("held")
+            message = taken.get(timeout=5)  # popped and recorded as unacknowledged
+            assert message.headers["argsrepr"] == "['job_a', 3]"
+            assert queue.steps_in_broker() == {("job_a", 3), ("job_a", 5)}
+            message.ack()
+            assert queue.steps_in_broker() == {("job_a", 5)}
+            taken.close()
+    finally:
+        queue.close()
+
+
 @pytest.fixture(scope="session")
 def stereo_drive(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from slam_core.synth import SynthConfig, generate_drive
@@ -291,6 +357,24 @@ def test_texture_parts_fan_out_and_merge_to_the_bytes_of_run_slam(
     assert timings["engine"] < timings["total"]
 
 
+def _at_texture_parts(
+    ctx: WorkerContext, drive: Path, dataset_id: str
+) -> tuple[dict[str, Any], int, int]:
+    """A job of 10-pair texture parts run through its SLAM stage: the job, its first part's
+    step and the number of parts."""
+    ctx.settings.texture_part_pairs = 10
+    shutil.copytree(drive, ctx.storage.dataset_data(dataset_id))
+    job = ctx.jobs.create(
+        owner="tester", dataset_id=dataset_id, params={"particles": 10, "frame_every": 0},
+        chunk_scans=2000,
+    )  # fmt: skip
+    assert advance_job(ctx, job["id"], 0) == "advanced"
+    assert advance_job(ctx, job["id"], 1) == "advanced"
+    record = ctx.jobs.get(job["id"])
+    assert record is not None and record["stage"] == "texture"
+    return job, int(record["stage_step0"]), int(record["parts_total"])
+
+
 def test_a_lost_part_message_is_resent_by_the_sweepers_duplicate(
     ctx: WorkerContext, stereo_drive: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -307,17 +391,7 @@ def test_a_lost_part_message_is_resent_by_the_sweepers_duplicate(
         return real(engine, params)
 
     monkeypatch.setattr(stages, "final_result", counted)
-    ctx.settings.texture_part_pairs = 10
-    shutil.copytree(stereo_drive, ctx.storage.dataset_data("ds_lost"))
-    job = ctx.jobs.create(
-        owner="tester", dataset_id="ds_lost", params={"particles": 10, "frame_every": 0},
-        chunk_scans=2000,
-    )  # fmt: skip
-    assert advance_job(ctx, job["id"], 0) == "advanced"
-    assert advance_job(ctx, job["id"], 1) == "advanced"
-    record = ctx.jobs.get(job["id"])
-    assert record is not None and record["stage"] == "texture"
-    s0, parts = record["stage_step0"], record["parts_total"]
+    job, s0, parts = _at_texture_parts(ctx, stereo_drive, "ds_lost")
     for n in range(s0, s0 + parts - 1):  # the last part's message is lost
         advance_job(ctx, job["id"], n)
     _sent(ctx).clear()
@@ -329,6 +403,33 @@ def test_a_lost_part_message_is_resent_by_the_sweepers_duplicate(
     final = _run_all(ctx, job["id"], s0 + parts - 1)
     assert final["state"] == "succeeded"
     assert calls == [final["scans_done"]]  # once, at the slam -> texture boundary
+
+
+def test_a_part_lost_from_the_broker_is_resent_itself(
+    ctx: WorkerContext, stereo_drive: Path
+) -> None:
+    """In a fanned-out stage the lost rule re-sends the lost part's own step (not part 0),
+    and a running part (its lock held) is not taken for lost."""
+    import time
+
+    from worker.sweeper import sweep_stalled
+
+    assert isinstance(ctx.queue, RecordingQueue)
+    ctx.settings.sweep_interval_s = 0.3
+    job, s0, parts = _at_texture_parts(ctx, stereo_drive, "ds_lost_part")
+    assert parts >= 3
+    advance_job(ctx, job["id"], s0)
+    running = ctx.jobs.acquire_lock(runner.part_lock_id(job["id"], s0 + 1), 30.0)
+    assert running is not None
+    ctx.queue.broker -= {(job["id"], s0 + 1), (job["id"], s0 + 2)}
+    _sent(ctx).clear()
+    assert job["id"] not in sweep_stalled(ctx, stall_after_s=600)
+    time.sleep(0.35)
+    assert job["id"] in sweep_stalled(ctx, stall_after_s=600)
+    assert [m for m in _sent(ctx) if m[1] == job["id"]] == [("texture", job["id"], s0 + 2)]
+    ctx.jobs.release_lock(runner.part_lock_id(job["id"], s0 + 1), running)
+    final = _run_all(ctx, job["id"], [s0 + n for n in range(1, parts)])
+    assert final["state"] == "succeeded"
 
 
 def test_the_stage_table_builds_the_queue_the_tasks_and_the_runner() -> None:
