@@ -66,8 +66,12 @@ services:
 
   worker:
     image: ${SLAM_IMAGE:-slam-service:latest}
+    # No gossip or mingle: nothing here uses them, and after each broker reconnect mingle
+    # waited 1 s for neighbours and gossip's restart failed with an AttributeError (Celery
+    # 5.7); the heartbeat stays for Flower.
     command: ["/opt/venv/bin/celery", "-A", "worker.app", "worker", "--loglevel=INFO",
-              "--concurrency=${SLAM_WORKER_CONCURRENCY:-1}", "-Q", "slam", "-n", "worker@%h"]
+              "--concurrency=${SLAM_WORKER_CONCURRENCY:-1}", "-Q", "slam", "-n", "worker@%h",
+              "--without-gossip", "--without-mingle"]
     environment:
       <<: *slam-env
       # The worker's main process touches this file every 5 s while it is connected to
