@@ -118,6 +118,41 @@ def field_window(
     return FieldWindow(field.reshape(mask.shape), ix0, iy0)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def place(
+    x: float,
+    y: float,
+    c: float,
+    s: float,
+    px: float,
+    py: float,
+    inv_res: float,
+    ix0: int,
+    iy0: int,
+    k: int,
+) -> tuple[float, float, int, int]:
+    """Scan point (px, py) on the pose (x, y) with yaw cosine ``c`` and sine ``s``, in a
+    window of ``1 / inv_res`` m cells starting at cell (ix0, iy0): its bilinear fractions
+    (fx, fy) and the window cell (row, column) it reads at a search's first offset, ``k``
+    cells down and left. Shared by every field correlation, which must agree to the bit."""
+    wx = x + c * px - s * py
+    wy = y + s * px + c * py
+    # continuous cell coordinates relative to the cell centres of the window
+    u = wx * inv_res - 0.5 - ix0
+    v = wy * inv_res - 0.5 - iy0
+    cu = int(np.floor(u))
+    cv = int(np.floor(v))
+    return u - cu, v - cv, cv - k, cu - k
+
+
+@njit(cache=True, nogil=True, inline="always")
+def bilinear(field: np.ndarray, r: int, q: int, fx: float, fy: float) -> float:
+    """The field between cells (r, q) and (r + 1, q + 1) at fractions (fx, fy)."""
+    f0 = field[r, q] + fx * (field[r, q + 1] - field[r, q])
+    f1 = field[r + 1, q] + fx * (field[r + 1, q + 1] - field[r + 1, q])
+    return f0 + fy * (f1 - f0)
+
+
 # Over 80 lines on purpose: one compiled loop nest; split, numba would call per point.
 @njit(cache=True, nogil=True)
 def _correlate_one(
@@ -154,26 +189,16 @@ def _correlate_one(
         for p in range(points.shape[0]):
             if support[p] == 0:
                 continue
-            wx = particles[n, 0] + c * points[p, 0] - s * points[p, 1]
-            wy = particles[n, 1] + s * points[p, 0] + c * points[p, 1]
-            # continuous cell coordinates relative to the cell centres of the window
-            u = wx * inv_res - 0.5 - ix0
-            v = wy * inv_res - 0.5 - iy0
-            cu = int(np.floor(u))
-            cv = int(np.floor(v))
-            fx = u - cu
-            fy = v - cv
-            col0 = cu - k
-            row0 = cv - k
+            fx, fy, row0, col0 = place(
+                particles[n, 0], particles[n, 1], c, s, points[p, 0], points[p, 1],
+                inv_res, ix0, iy0, k,
+            )  # fmt: skip
             if col0 < 0 or row0 < 0 or col0 + width >= w or row0 + width >= h:
                 continue  # the window is sized so this does not happen
             for a in range(width):
                 r = row0 + a
                 for b in range(width):
-                    q = col0 + b
-                    f0 = field[r, q] + fx * (field[r, q + 1] - field[r, q])
-                    f1 = field[r + 1, q] + fx * (field[r + 1, q + 1] - field[r + 1, q])
-                    sc[j, a, b] += f0 + fy * (f1 - f0)
+                    sc[j, a, b] += bilinear(field, r, col0 + b, fx, fy)
     top = -np.inf
     bj = 0
     ba = k

@@ -73,7 +73,7 @@ def _score_block(
     sc: np.ndarray,
 ) -> None:
     """Exact scores of yaw ``j``'s offsets rows a0..a1-1, columns b0..b1-1, points in order
-    (``_correlate_one``'s arithmetic)."""
+    (``_correlate_one``'s arithmetic: ``likelihood.place`` and ``likelihood.bilinear``)."""
     for a in range(a0, a1):
         for b in range(b0, b1):
             sc[j, a, b] = 0.0
@@ -83,10 +83,7 @@ def _score_block(
         for a in range(a0, a1):
             r = row0[j, p] + a
             for b in range(b0, b1):
-                q = col0[j, p] + b
-                f0 = field[r, q] + fx[j, p] * (field[r, q + 1] - field[r, q])
-                f1 = field[r + 1, q] + fx[j, p] * (field[r + 1, q + 1] - field[r + 1, q])
-                sc[j, a, b] += f0 + fy[j, p] * (f1 - f0)
+                sc[j, a, b] += likelihood.bilinear(field, r, col0[j, p] + b, fx[j, p], fy[j, p])
 
 
 @njit(cache=True, nogil=True)
@@ -124,17 +121,15 @@ def correlate_pruned(
         c = np.cos(yaw)
         s = np.sin(yaw)
         for p in range(n_pts):
-            wx = guess[0] + c * points[p, 0] - s * points[p, 1]
-            wy = guess[1] + s * points[p, 0] + c * points[p, 1]
-            u = wx * inv_res - 0.5 - ix0
-            v = wy * inv_res - 0.5 - iy0
-            cu = int(np.floor(u))
-            cv = int(np.floor(v))
-            fx[j, p] = u - cu
-            fy[j, p] = v - cv
-            col0[j, p] = cu - k
-            row0[j, p] = cv - k
-            ok[j, p] = not (cu - k < 0 or cv - k < 0 or cu - k + width >= w or cv - k + width >= h)
+            fx[j, p], fy[j, p], row0[j, p], col0[j, p] = likelihood.place(
+                guess[0], guess[1], c, s, points[p, 0], points[p, 1], inv_res, ix0, iy0, k
+            )
+            ok[j, p] = not (
+                col0[j, p] < 0
+                or row0[j, p] < 0
+                or col0[j, p] + width >= w
+                or row0[j, p] + width >= h
+            )
     nb = (width + BLOCK - 1) // BLOCK
     bounds = np.zeros(n_yaw * nb * nb)
     for j in range(n_yaw):
