@@ -18,6 +18,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from slam_core import fpmath, kernels, likelihood, match_pruned
 from slam_core.grid import TiledGrid
@@ -327,14 +328,41 @@ def local_cloud(scans: PlacedScans, nodes: Sequence[int], centre: int, cell: flo
         return np.zeros((0, 2))
     world = np.concatenate(clouds)
     pose = scans.poses[centre]
+    # the angle's cosine and sine by numpy's, not the compiled kernel's, functions
     c, s = np.cos(pose[2]), np.sin(pose[2])
-    d = world - pose[:2]
-    local = np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]])
-    keys = np.floor(local / cell).astype(np.int64)
-    # one integer per cell (a row-wise unique sorts structured rows, several times slower)
-    keys -= keys.min(axis=0)
-    _, first = np.unique(keys[:, 0] * (int(keys[:, 1].max()) + 1) + keys[:, 1], return_index=True)
-    return np.ascontiguousarray(local[np.sort(first)])
+    return _first_per_cell(world, float(pose[0]), float(pose[1]), float(c), float(s), cell)
+
+
+@njit(cache=True, nogil=True)
+def _first_per_cell(
+    world: np.ndarray, x: float, y: float, c: float, s: float, cell: float
+) -> np.ndarray:
+    """(M, 2) the points ``world`` (N, 2) in the frame at (x, y) with yaw cosine ``c`` and
+    sine ``s``, the first of each ``cell`` m cell, in order: one pass and a set (numpy's
+    ``unique`` sorted the cell keys, 5x slower on a cloud of 7 scans; same bits)."""
+    n = world.shape[0]
+    local = np.empty((n, 2))
+    kx = np.empty(n, np.int64)
+    ky = np.empty(n, np.int64)
+    for i in range(n):
+        d0 = world[i, 0] - x
+        d1 = world[i, 1] - y
+        local[i, 0] = c * d0 + s * d1
+        local[i, 1] = -s * d0 + c * d1
+        kx[i] = np.int64(np.floor(local[i, 0] / cell))
+        ky[i] = np.int64(np.floor(local[i, 1] / cell))
+    x0, y0 = kx.min(), ky.min()
+    span = ky.max() - y0 + 1
+    seen = set()
+    first = np.empty(n, np.int64)
+    m = 0
+    for i in range(n):
+        key = (kx[i] - x0) * span + (ky[i] - y0)
+        if key not in seen:
+            seen.add(key)
+            first[m] = i
+            m += 1
+    return local[first[:m]]
 
 
 def path_cloud(
