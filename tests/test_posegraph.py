@@ -806,3 +806,25 @@ def test_submap_runs_keep_each_submap_on_one_thread() -> None:
     assert abs(len(runs[0]) - len(runs[1])) <= 3
     assert [r.tolist() for r in pl.submap_runs(centres, 1)] == [[0, 1, 5, 2, 4, 3, 7, 8, 6, 9]]
     assert [r.tolist() for r in pl.submap_runs([], 2)] == [[]]
+
+
+def test_local_cloud_keeps_the_first_point_of_each_cell_in_order() -> None:
+    """The compiled one-point-per-cell pass against its definition in numpy (the cell
+    keys' first occurrences, in point order), to the bit, on random scans and poses."""
+    rng = np.random.default_rng(5)
+    for _ in range(40):
+        poses = np.column_stack(
+            [rng.uniform(-500, 500, 6), rng.uniform(-500, 500, 6), rng.uniform(-4, 4, 6)]
+        )
+        points = [rng.normal(0, 15, (int(rng.integers(1, 800)), 2)) for _ in range(6)]
+        scans = pm.PlacedScans(poses, points)
+        cell = float(rng.choice([0.05, 0.2, 0.4]))
+        got = pm.local_cloud(scans, [0, 2, 3, 5], 2, cell)
+        world = np.concatenate([scans.world(q) for q in (0, 2, 3, 5)])
+        c, s = np.cos(poses[2, 2]), np.sin(poses[2, 2])
+        d = world - poses[2, :2]
+        local = np.column_stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]])
+        keys = np.floor(local / cell).astype(np.int64)
+        _, first = np.unique(keys, axis=0, return_index=True)
+        want = local[np.sort(first)]
+        assert got.shape == want.shape and got.tobytes() == want.tobytes()
