@@ -5,9 +5,10 @@ per drive. In numpy each Gauss-Newton iteration was ~15 array calls and a KD-tre
 and each cloud's normals a KD-tree query and a stack of 2 x 2 eigen decompositions, so the
 calls, not the arithmetic, set the cost. Here a registration is one compiled loop and a
 cloud's normals another: neighbours from a bucket grid (``Buckets``: a point within ``r``
-m is in the cells within ``ceil(r / cell)`` of the query's), the weighted normal
-equations summed point by point, a 3 x 3 solve; the normals' 2 x 2 eigen problem in
-closed form. Neighbour searches are exact (ties: the lower index); the sums run in point
+m is in the cells within ``ceil(r / cell)`` of the query's, searched from the query's
+column outward, a column or row farther than the best so far skipped), the weighted
+normal equations summed point by point, a 3 x 3 solve; the normals' 2 x 2 eigen problem
+in closed form. Neighbour searches are exact (ties: the lower index); the sums run in point
 order, so results are deterministic, though not the numpy form's bits (BLAS and LAPACK
 sum in their own orders): the matrix decided on that (bench/RESULTS.md, session 9).
 
@@ -28,6 +29,9 @@ DONE, TOO_FEW, UNINFORMATIVE = 0, 1, 2
 CELL = 0.25
 # the normals' first search radius (m): a point's 8 nearest are usually well within it
 NEAR = 0.5
+# m taken off a column's distance before it is skipped: a point's bucket comes from a
+# rounded division, so it may lie a few ulps outside the column's exact bounds
+_SLACK = 1e-6
 
 
 @njit(cache=True, nogil=True)
@@ -57,6 +61,24 @@ def _column(keys: np.ndarray, ix: int, ny: int, cy: int, span: int) -> tuple[int
     return first, int(np.searchsorted(keys, hi, side="right"))
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _beyond(ix: int, cx: int, px: float, x0: float, cell: float, bound: float) -> bool:
+    """Whether every point of bucket column ``ix`` (the grid's corner at x ``x0``) is
+    farther than ``sqrt(bound)`` m from a query at x ``px`` in column ``cx``."""
+    if ix == cx:
+        return False
+    edge = x0 + (ix if ix > cx else ix + 1) * cell
+    gap = abs(px - edge) - _SLACK
+    return gap > 0.0 and gap * gap > bound
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _rows(bound: float, cell: float, span: int) -> int:
+    """How many rows either side of a query's can hold a point within ``sqrt(bound)`` m:
+    a row ``m`` away is at least ``m - 1`` cells off (at most ``span``)."""
+    return min(span, int((math.sqrt(bound) + _SLACK) / cell) + 1)
+
+
 @njit(cache=True, nogil=True)
 def _nearest(
     px: float,
@@ -78,18 +100,29 @@ def _nearest(
         return -1
     cx = int(fx)
     cy = int(fy)
+    lo = max(cx - span, 0)
+    hi = min(cx + span + 1, nx)
     best = -1
     best_d2 = reach * reach
-    for ix in range(max(cx - span, 0), min(cx + span + 1, nx)):
-        first, end = _column(keys, ix, ny, cy, span)
-        for t in range(first, end):
-            j = order[t]
-            dx = px - points[j, 0]
-            dy = py - points[j, 1]
-            d2 = dx * dx + dy * dy
-            if d2 < best_d2 or (d2 == best_d2 and best >= 0 and j < best):
-                best = j
-                best_d2 = d2
+    # the query's column, then outward on each side while a column's near edge is within
+    # the best distance so far: one beyond it holds no nearer point, nor one as near (so
+    # the answer, ties included, is the full search's)
+    start = min(max(cx, lo), hi - 1)
+    for side in range(2):
+        ix = start if side == 0 else start - 1
+        while lo <= ix < hi:
+            if _beyond(ix, cx, px, shape[0], cell, best_d2):
+                break
+            first, end = _column(keys, ix, ny, cy, _rows(best_d2, cell, span))
+            for t in range(first, end):
+                j = order[t]
+                dx = px - points[j, 0]
+                dy = py - points[j, 1]
+                d2 = dx * dx + dy * dy
+                if d2 < best_d2 or (d2 == best_d2 and best >= 0 and j < best):
+                    best = j
+                    best_d2 = d2
+            ix = ix + 1 if side == 0 else ix - 1
     return best
 
 
@@ -117,26 +150,40 @@ def _k_nearest(
     cy = int((py - shape[1]) / cell)
     reach2 = reach * reach
     found = 0
-    for ix in range(max(cx - span, 0), min(cx + span + 1, nx)):
-        first, end = _column(keys, ix, ny, cy, span)
-        for t in range(first, end):
-            j = order[t]
-            dx = points[j, 0] - px
-            dy = points[j, 1] - py
-            d2 = dx * dx + dy * dy
-            if d2 >= reach2:
-                continue
-            last = near_d2[k - 1]
-            if found == k and (d2 > last or (d2 == last and j > near[k - 1])):
-                continue
-            at = min(found, k - 1)  # insert, keeping (d2, index) ascending
-            while at > 0 and (near_d2[at - 1] > d2 or (near_d2[at - 1] == d2 and near[at - 1] > j)):
-                near_d2[at] = near_d2[at - 1]
-                near[at] = near[at - 1]
-                at -= 1
-            near_d2[at] = d2
-            near[at] = j
-            found = min(found + 1, k)
+    lo = max(cx - span, 0)
+    hi = min(cx + span + 1, nx)
+    # as in ``_nearest``: outward from the query's column, a column or row farther than
+    # the k-th nearest so far (once there are k) skipped; the k kept do not depend on the
+    # order points are met in
+    start = min(max(cx, lo), hi - 1)
+    for side in range(2):
+        ix = start if side == 0 else start - 1
+        while lo <= ix < hi:
+            bound = near_d2[k - 1] if found == k else reach2
+            if _beyond(ix, cx, px, shape[0], cell, bound):
+                break
+            first, end = _column(keys, ix, ny, cy, _rows(bound, cell, span))
+            for t in range(first, end):
+                j = order[t]
+                dx = points[j, 0] - px
+                dy = points[j, 1] - py
+                d2 = dx * dx + dy * dy
+                if d2 >= reach2:
+                    continue
+                last = near_d2[k - 1]
+                if found == k and (d2 > last or (d2 == last and j > near[k - 1])):
+                    continue
+                at = min(found, k - 1)  # insert, keeping (d2, index) ascending
+                while at > 0 and (
+                    near_d2[at - 1] > d2 or (near_d2[at - 1] == d2 and near[at - 1] > j)
+                ):
+                    near_d2[at] = near_d2[at - 1]
+                    near[at] = near[at - 1]
+                    at -= 1
+                near_d2[at] = d2
+                near[at] = j
+                found = min(found + 1, k)
+            ix = ix + 1 if side == 0 else ix - 1
     return found
 
 
