@@ -34,6 +34,30 @@ def test_nearest_is_the_kd_trees_within_every_reach() -> None:
             assert 0 < (got >= 0).sum() < got.size  # some within reach, some not
 
 
+def test_neighbour_searches_break_ties_by_the_lower_index() -> None:
+    """On a cloud with repeated and grid-aligned points (many equal distances) the
+    pruned searches give what a brute-force one does: nearest, then the lower index."""
+    rng = np.random.default_rng(7)
+    pts = np.round(rng.uniform(-6.0, 6.0, size=(400, 2)) * 4.0) / 4.0
+    pts[:150] = pts[150:300]
+    grid = icp.buckets(pts, icp.CELL)
+    queries = np.round(rng.uniform(-7.0, 7.0, size=(400, 2)) * 8.0) / 8.0
+    for reach in (0.3, 0.5, 1.0, 2.0):
+        for x, y in queries:
+            d2 = (pts[:, 0] - x) ** 2 + (pts[:, 1] - y) ** 2
+            inside = np.flatnonzero(d2 < reach * reach)
+            want = inside[np.lexsort((inside, d2[inside]))][0] if inside.size else -1
+            assert icp._nearest(x, y, pts, grid, icp.CELL, reach) == want
+    near_grid = icp.buckets(pts, icp.NEAR)
+    near, near_d2 = np.empty(8, np.int64), np.empty(8)
+    for p in range(pts.shape[0]):
+        d2 = ((pts - pts[p]) ** 2).sum(axis=1)
+        inside = np.flatnonzero(d2 < 1.0)
+        want = inside[np.lexsort((inside, d2[inside]))][:8]
+        found = icp._k_nearest(p, pts, near_grid, icp.NEAR, 1.0, near, near_d2)
+        assert found == want.size and np.array_equal(near[:found], want)
+
+
 def test_line_normals_are_the_eigen_decompositions() -> None:
     k, reach, flat = 8, 2.0, 0.1
     for seed in range(3):
