@@ -54,15 +54,15 @@ def count_multires(*a):
 
 kernels.correlate, search.correlate = count_exhaustive, count_multires
 with tempfile.TemporaryDirectory() as out:
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     s = run_slam(sys.argv[1], out, params, progress=False)
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     digest = hashlib.sha256()
     for name in ("trajectory.tum", "occupancy.npy"):
         digest.update((Path(out) / name).read_bytes())
 stages = s["timings_s"]["engine_stages"]
 print(json.dumps({
-    "search": params.search, "scans": s["scans_processed"], "wall_s": wall,
+    "search": params.search, "scans": s["scans_processed"], "wall_s": wall, "cpu_s": cpu,
     "engine_s": s["timings_s"]["engine"], "correlation_s": stages["correlation"],
     "updates": s["filter"]["updates"], "cells_read": reads[0],
     "aligned_m": (s.get("trajectory_error") or {}).get("slam", {}).get("aligned", {}).get("rmse"),

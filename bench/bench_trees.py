@@ -63,7 +63,8 @@ def main(argv: list[str] | None = None) -> int:
                     f"{drive.name} rep {rep} {name} load {before}: wall {r['wall_s']:.2f} s "
                     f"({r['scans'] / r['wall_s']:.0f} scans/s), filter {r['engine_s']:.2f} s "
                     f"({r['scans'] / r['engine_s']:.0f} scans/s), not filter "
-                    f"{r['wall_s'] - r['engine_s']:.2f} s: {parts}; sha {r['sha256']}",
+                    f"{r['wall_s'] - r['engine_s']:.2f} s: {parts}; CPU {r['cpu_s']:.2f} s "
+                    f"(all threads: less moved by other load than wall time); sha {r['sha256']}",
                     flush=True,
                 )
     if args.reference_seconds > 0:
