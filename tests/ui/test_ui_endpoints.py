@@ -87,7 +87,9 @@ def test_job_events_stream_the_record_until_the_end(
     api_url: str, worker: Worker, alice_dataset: dict[str, Any]
 ) -> None:
     with SlamClient(api_url, ALICE) as alice:
-        job = alice.create_job(alice_dataset["id"], {"particles": 30, "seed": 2})
+        # long enough (about 2 s, in several steps) for the 0.5 s polls to see it mid-way: with
+        # 30 particles in 200-scan chunks it took 0.66 s and a CI run saw only 0 and 100
+        job = alice.create_job(alice_dataset["id"], {"particles": 300, "seed": 2}, chunk_scans=50)
     headers = {"Authorization": f"Bearer {ALICE}"}
     with httpx.stream(
         "GET", f"{api_url}/v1/jobs/{job['id']}/events", headers=headers, timeout=240
