@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import random
 import sys
 import tempfile
@@ -29,17 +28,8 @@ from typing import Any
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests" / "compose"))
 
-from compose_harness import (  # noqa: E402
-    API_KEY,
-    CHUNK_SCANS,
-    DRIVE_SECONDS,
-    JOB_PARAMS,
-    PROJECT,
-    Stack,
-    free_port,
-)
+from compose_harness import DRIVE_SECONDS, JOB_PARAMS, Stack, new_stack  # noqa: E402
 
-from service.client import SlamClient  # noqa: E402
 from slam_core.synth import generate_drive  # noqa: E402
 
 LOST = "lost from the broker"
@@ -61,14 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path(tempfile.gettempdir()) / "restarts")
     args = parser.parse_args(argv)
     rng = random.Random(args.seed)
-    port = free_port()
-    env = dict(os.environ)
-    env.update(
-        SLAM_PORT=str(port), SLAM_BIND="127.0.0.1", SLAM_API_KEYS=API_KEY,
-        SLAM_CHUNK_SCANS=str(CHUNK_SCANS), COMPOSE_PROJECT_NAME=PROJECT,
-    )  # fmt: skip
-    url = f"http://127.0.0.1:{port}"
-    stack = Stack(env=env, url=url, client=SlamClient(url, API_KEY))
+    stack = new_stack()
     stack.compose("down", "-v", "--remove-orphans", check=False)
     stuck = False
     try:

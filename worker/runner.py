@@ -179,6 +179,13 @@ def due_steps(ctx: WorkerContext, job: dict[str, Any]) -> tuple[list[tuple[str, 
     return [(stage, done + p) for p in range(parts) if p not in finished], done + parts - 1
 
 
+def idle_parts(
+    ctx: WorkerContext, job: dict[str, Any], steps: list[tuple[str, int]]
+) -> list[tuple[str, int]]:
+    """Those of a fanned-out stage's part ``steps`` that no worker is running (unlocked)."""
+    return [(s, n) for s, n in steps if not ctx.jobs.is_locked(part_lock_id(job["id"], n))]
+
+
 def _duplicate(ctx: WorkerContext, job: dict[str, Any]) -> tuple[str, list[tuple[str, int]]]:
     """A step already committed: re-send the successors if they may never have gone out."""
     due, last = due_steps(ctx, job)
@@ -394,8 +401,7 @@ def _part_locked(
     if part in jobs.parts_done(job_id):
         # Only a redelivery or the sweeper sends a done part again: a message of another
         # part may have been lost, so re-send those neither done nor running.
-        due, _ = due_steps(ctx, job)
-        lost = [(s, n) for s, n in due if not jobs.is_locked(part_lock_id(job_id, n))]
+        lost = idle_parts(ctx, job, due_steps(ctx, job)[0])
         return ("duplicate-resent", lost) if lost else ("duplicate", [])
 
     stage: str = job["stage"]

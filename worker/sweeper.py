@@ -30,7 +30,7 @@ from typing import Any
 from redis.typing import EncodableT, FieldT
 
 from service.jobs_store import TERMINAL_STATES, JobState
-from worker.runner import WorkerContext, due_steps, in_fan_out, part_lock_id
+from worker.runner import WorkerContext, due_steps, idle_parts, in_fan_out, part_lock_id
 
 log = logging.getLogger(__name__)
 
@@ -76,7 +76,7 @@ def _unaccounted(ctx: WorkerContext, job: dict[str, Any]) -> list[tuple[str, int
     if int(job["enqueued_step"]) < last:
         return []  # not all sent yet: the "never sent" rule's case
     if in_fan_out(job):
-        return [(s, n) for s, n in due if not ctx.jobs.is_locked(part_lock_id(job["id"], n))]
+        return idle_parts(ctx, job, due)
     return [] if ctx.jobs.is_locked(job["id"]) else due
 
 

@@ -8,6 +8,7 @@ Needs a Docker engine with Compose v2. Outside CI a missing engine skips these t
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import socket
 import subprocess
@@ -85,3 +86,20 @@ class Stack:
                 pass
             time.sleep(1)
         raise TimeoutError("API did not become ready")
+
+
+def new_stack() -> Stack:
+    """The compose project on a free port with this environment, the test key and chunk
+    size; recovery settings are the shipped defaults (a killed worker's job must come back
+    within a minute with them: no shortened timeouts here). Not started."""
+    port = free_port()
+    env = dict(os.environ)
+    env.update(
+        SLAM_PORT=str(port),
+        SLAM_BIND="127.0.0.1",
+        SLAM_API_KEYS=API_KEY,
+        SLAM_CHUNK_SCANS=str(CHUNK_SCANS),
+        COMPOSE_PROJECT_NAME=PROJECT,
+    )
+    url = f"http://127.0.0.1:{port}"
+    return Stack(env=env, url=url, client=SlamClient(url, API_KEY))

@@ -14,18 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from compose_harness import (
-    API_KEY,
-    CHUNK_SCANS,
-    DRIVE_SECONDS,
-    JOB_PARAMS,
-    PROJECT,
-    Stack,
-    docker_ready,
-    free_port,
-)
-
-from service.client import SlamClient
+from compose_harness import DRIVE_SECONDS, JOB_PARAMS, Stack, docker_ready, new_stack
 
 
 @pytest.fixture(scope="session")
@@ -35,19 +24,7 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
         if os.environ.get("CI") == "true":
             pytest.fail(f"compose tests are required in CI: {reason}")
         pytest.skip(reason)
-    port = free_port()
-    env = dict(os.environ)
-    env.update(
-        SLAM_PORT=str(port),
-        SLAM_BIND="127.0.0.1",
-        SLAM_API_KEYS=API_KEY,
-        SLAM_CHUNK_SCANS=str(CHUNK_SCANS),
-        COMPOSE_PROJECT_NAME=PROJECT,
-        # Recovery settings are the shipped defaults: a killed worker's job must come back
-        # within a minute with them (no shortened timeouts here).
-    )
-    url = f"http://127.0.0.1:{port}"
-    stack = Stack(env=env, url=url, client=SlamClient(url, API_KEY))
+    stack = new_stack()
     stack.compose("down", "-v", "--remove-orphans", check=False)
     try:
         stack.compose("build", timeout=1800)

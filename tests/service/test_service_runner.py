@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import time
 from pathlib import Path
 from typing import Any
 
@@ -221,8 +222,6 @@ def test_sweeper_resends_a_step_lost_from_the_broker_within_a_sweep_interval(
     """Sent, not running, and neither queued nor taken (a broker restart between a
     worker's pop and its record): re-sent once it was missing for a sweep interval, long
     before the stall period."""
-    import time
-
     from worker.sweeper import sweep_stalled
 
     assert isinstance(ctx.queue, RecordingQueue)
@@ -410,8 +409,6 @@ def test_a_part_lost_from_the_broker_is_resent_itself(
 ) -> None:
     """In a fanned-out stage the lost rule re-sends the lost part's own step (not part 0),
     and a running part (its lock held) is not taken for lost."""
-    import time
-
     from worker.sweeper import sweep_stalled
 
     assert isinstance(ctx.queue, RecordingQueue)
