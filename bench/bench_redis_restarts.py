@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     stack.compose("down", "-v", "--remove-orphans", check=False)
     stuck = False
     try:
-        stack.compose("build", timeout=1800)
+        stack.build()
         stack.wait_healthy()
         with tempfile.TemporaryDirectory() as tmp:
             drive = Path(tmp) / "drive"

@@ -4,6 +4,12 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
+# A full disk fails deep inside pip or docker with an obscure OSError; say so up front.
+free_gb=$(df -Pk . | awk 'NR==2 {print int($4 / 1048576)}')
+if [ "$free_gb" -lt 10 ]; then
+    echo "== warning: only ${free_gb} GB free here; the venv, the images and the tests need about 10 GB" >&2
+fi
+
 # System packages the tests start themselves (a real Redis server, a headless Chromium
 # that loads /docs).
 for tool in redis-server:redis-server chromium:chromium; do

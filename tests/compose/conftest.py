@@ -27,7 +27,7 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     stack = new_stack()
     stack.compose("down", "-v", "--remove-orphans", check=False)
     try:
-        stack.compose("build", timeout=1800)
+        stack.build()
         stack.wait_healthy()
         yield stack
     finally:
