@@ -176,7 +176,7 @@ def annotate(img: np.ndarray, cell_m: float, caption: str = "", legend: bool = T
             cv2.putText(strip, label, (x0 + swatch + pad // 2, y), FONT, scale, INK, stroke,
                         cv2.LINE_AA)  # fmt: skip
     canvas = np.empty((h + strip.shape[0], width, 3), np.uint8)
-    canvas[:] = COLOURS["unknown"]
     canvas[:h, :w] = img
+    canvas[:h, w:] = COLOURS["unknown"]  # filling only the padding: a city map is 28 MB
     canvas[h:] = strip
     return canvas
