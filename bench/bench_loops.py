@@ -209,7 +209,9 @@ def line(r: dict[str, Any]) -> str:
     )
 
 
-def main(argv: list[str] | None = None) -> int:
+def parse(argv: list[str] | None = None) -> argparse.Namespace:
+    """The command line, with ``run_overrides`` (the ``--set`` items as a dict) and
+    ``cells`` ((world, hz, seed) in the order they run)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("what", choices=["state", "backend"])
     parser.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "slam_bench")
@@ -227,8 +229,13 @@ def main(argv: list[str] | None = None) -> int:
     args.run_overrides = {
         k: json.loads(v) for k, _, v in (item.partition("=") for item in args.set)
     }
-    cells = [(w, h, s) for s in args.seeds for w in args.worlds for h in args.hz]
-    {"state": cmd_state, "backend": cmd_backend}[args.what](args, cells)
+    args.cells = [(w, h, s) for s in args.seeds for w in args.worlds for h in args.hz]
+    return args
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse(argv)
+    {"state": cmd_state, "backend": cmd_backend}[args.what](args, args.cells)
     return 0
 
 
