@@ -141,7 +141,8 @@ class SlamClient:
     def _retrying(
         self, what: Callable[[], Any], retry_if: Callable[[ApiError], bool] | None = None
     ) -> Any:
-        """Run ``what``, retrying on broken connections, 5xx and ``retry_if`` with backoff."""
+        """Run ``what``, retrying on broken connections, 5xx but 507 (storage full) and
+        ``retry_if``, with backoff."""
         started = time.monotonic()
         attempt = 0
         while True:
@@ -150,6 +151,8 @@ class SlamClient:
             except httpx.TransportError as exc:
                 self._pause(attempt, exc, started)
             except ApiError as exc:
+                if exc.status == 507:  # storage full: waiting a few seconds does not help
+                    raise
                 if exc.status < 500 and not (retry_if is not None and retry_if(exc)):
                     raise
                 self._pause(attempt, exc, started)
@@ -215,7 +218,9 @@ class SlamClient:
                     offset = int(state["offset"])
                     failures, started = 0, time.monotonic()
                 except (httpx.TransportError, ApiError) as exc:
-                    if isinstance(exc, ApiError) and exc.status not in (409,) and exc.status < 500:
+                    if isinstance(exc, ApiError) and (
+                        exc.status == 507 or (exc.status != 409 and exc.status < 500)
+                    ):
                         raise
                     self._pause(failures, exc, started)
                     failures += 1

@@ -6,12 +6,15 @@
   lone surrogates, over-long numbers and invalid UTF-8 are refused before anything could
   echo them;
 - Redis unreachable: 503 with ``Retry-After``;
+- the storage out of room (``ENOSPC``, ``EDQUOT``): 507, saying so (what was stored
+  before is untouched);
 - anything else: 500 with a request id, logged once with its traceback
   (:class:`CatchAllMiddleware`), and the connection stays usable.
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import re
@@ -35,6 +38,13 @@ from slam_core.errors import ArchiveError, DatasetError, ParameterError, SlamErr
 log = logging.getLogger("service.errors")
 
 REDIS_RETRY_AFTER_S = 5
+# Errnos of a file system out of room: the operator's problem, not the request's.
+STORAGE_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
+STORAGE_FULL_DETAIL = (
+    "the server's storage is full: this request was not completed (datasets and results "
+    "stored before are untouched); retry once space has been freed (a refused commit "
+    "discards its upload: upload again)"
+)
 
 
 def _core_detail(exc: SlamError) -> str:
@@ -106,6 +116,15 @@ def install_error_handlers(app: FastAPI, settings: Settings) -> None:
                 headers=headers,
             )
         return await http_exception_handler(request, exc)
+
+    @app.exception_handler(OSError)
+    async def _storage_full(request: Request, exc: OSError) -> JSONResponse:
+        if exc.errno not in STORAGE_FULL_ERRNOS:
+            raise exc  # to the catch-all: a 500 with a request id
+        log.error("storage full: %s %s: %s", request.method, request.url.path, exc)
+        return JSONResponse(
+            {"detail": STORAGE_FULL_DETAIL}, status_code=status.HTTP_507_INSUFFICIENT_STORAGE
+        )
 
     app.add_exception_handler(redis.ConnectionError, _redis_down)
     app.add_exception_handler(redis.TimeoutError, _redis_down)

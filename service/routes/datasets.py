@@ -52,6 +52,7 @@ _ARCHIVE_BODY: dict[str, Any] = {
 _ERRORS: dict[int | str, dict[str, Any]] = {
     **error_responses(400, 401, 404, 409, 413, 422),
     429: {"model": Message, "description": "Quota or ingest capacity reached"},
+    507: {"model": Message, "description": "The server's storage is full"},
 }
 
 
