@@ -37,6 +37,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests" / "service"))
 sys.path.insert(0, str(REPO / "tests"))
 
+import svc_harness  # noqa: E402
 from shared_paths import REAL_PARAM  # noqa: E402
 from svc_harness import KEYS, ApiServer, RedisServer, Worker, wait_until  # noqa: E402
 
@@ -248,11 +249,10 @@ def main() -> None:
         root = Path(tmp)
         server = RedisServer(root / "redis")
         server.start()
-        env = {k: v for k, v in os.environ.items() if not k.startswith("SLAM_")}
-        env.update(
-            SLAM_REDIS_URL=server.url,
-            SLAM_STORAGE_ROOT=str(root / "storage"),
-            SLAM_API_KEYS=",".join(KEYS.values()),
+        env = svc_harness.process_env(
+            server.url,
+            root / "storage",
+            ",".join(KEYS.values()),
             SLAM_CHUNK_SCANS="500",
             PYTHONUNBUFFERED="1",
         )

@@ -59,6 +59,15 @@ def _spawn(
     return proc
 
 
+def process_env(redis_url: str, storage_root: Path, keys: str, **extra: str) -> dict[str, str]:
+    """This process's environment without its ``SLAM_`` settings, plus a service's: the
+    Redis URL, the storage root, the API keys (comma-separated) and ``extra`` ones."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SLAM_")}
+    env.update(SLAM_REDIS_URL=redis_url, SLAM_STORAGE_ROOT=str(storage_root), SLAM_API_KEYS=keys)
+    env.update(extra)
+    return env
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -29,7 +29,16 @@ from typing import Any
 import httpx
 import pytest
 import redis
-from svc_harness import CHUNK_SCANS, JOB_PARAMS, KEYS, ApiServer, RedisServer, Worker, wait_until
+from svc_harness import (
+    CHUNK_SCANS,
+    JOB_PARAMS,
+    KEYS,
+    ApiServer,
+    RedisServer,
+    Worker,
+    process_env,
+    wait_until,
+)
 
 from service.client import SlamClient
 from service.settings import Settings
@@ -44,11 +53,10 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
     root = tmp_path_factory.mktemp("defaults")
     server = RedisServer(root / "redis")
     server.start()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("SLAM_")}
-    env.update(
-        SLAM_REDIS_URL=server.url,
-        SLAM_STORAGE_ROOT=str(root / "storage"),
-        SLAM_API_KEYS=",".join(KEYS.values()),
+    env = process_env(
+        server.url,
+        root / "storage",
+        ",".join(KEYS.values()),
         SLAM_CHUNK_SCANS=str(CHUNK_SCANS),
         SLAM_QUEUE_NAME="defaults",
         PYTHONUNBUFFERED="1",

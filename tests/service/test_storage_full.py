@@ -11,7 +11,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from svc_harness import KEYS, ApiServer, RedisServer
+from svc_harness import KEYS, ApiServer, RedisServer, process_env
 
 from service.client import ApiError, SlamClient, pack_dataset
 from service.errors import STORAGE_FULL_DETAIL
@@ -55,13 +55,7 @@ def full_api(
     root = tmp_path_factory.mktemp("storage-full-servers")
     redis_server = RedisServer(root / "redis")
     redis_server.start()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("SLAM_")}
-    env.update(
-        SLAM_REDIS_URL=redis_server.url,
-        SLAM_STORAGE_ROOT=str(mount / "storage"),
-        SLAM_API_KEYS=KEYS["alice"],
-        TMPDIR=str(root),
-    )
+    env = process_env(redis_server.url, mount / "storage", KEYS["alice"], TMPDIR=str(root))
     api = ApiServer(env, root / "uvicorn.log")
     api.start()
     try:
