@@ -14,7 +14,6 @@
 
 from __future__ import annotations
 
-import errno
 import json
 import logging
 import re
@@ -31,15 +30,13 @@ from starlette.types import Message, Receive, Scope, Send
 
 from service.asgi import HttpMiddleware, request_id_of
 from service.settings import Settings
-from service.storage import StorageError
+from service.storage import StorageError, is_storage_full
 from service.strict_json import StrictJsonMiddleware
 from slam_core.errors import ArchiveError, DatasetError, ParameterError, SlamError
 
 log = logging.getLogger("service.errors")
 
 REDIS_RETRY_AFTER_S = 5
-# Errnos of a file system out of room: the operator's problem, not the request's.
-STORAGE_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
 STORAGE_FULL_DETAIL = (
     "the server's storage is full: this request was not completed (datasets and results "
     "stored before are untouched); retry once space has been freed (a refused commit "
@@ -119,7 +116,7 @@ def install_error_handlers(app: FastAPI, settings: Settings) -> None:
 
     @app.exception_handler(OSError)
     async def _storage_full(request: Request, exc: OSError) -> JSONResponse:
-        if exc.errno not in STORAGE_FULL_ERRNOS:
+        if not is_storage_full(exc):
             raise exc  # to the catch-all: a 500 with a request id
         log.error("storage full: %s %s: %s", request.method, request.url.path, exc)
         return JSONResponse(

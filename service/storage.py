@@ -16,6 +16,7 @@ name a file outside it.
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import os
 import re
@@ -28,6 +29,15 @@ from pathlib import Path
 
 _ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+
+
+# Errnos of a file system out of room: the operator's problem, not the request's or the job's.
+STORAGE_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT})
+
+
+def is_storage_full(exc: BaseException) -> bool:
+    """The error is the storage running out of room (disk full, quota reached)."""
+    return isinstance(exc, OSError) and exc.errno in STORAGE_FULL_ERRNOS
 
 
 class StorageError(Exception):

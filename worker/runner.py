@@ -49,6 +49,7 @@ from service.jobs_store import (
 )
 from service.metrics import record_step
 from service.stage_table import BY_NAME, STAGES
+from service.storage import is_storage_full
 from service.webhooks import job_finished
 from worker import stages as stage_functions
 from worker.context import StepResult, WorkerContext, context_from_settings
@@ -224,7 +225,11 @@ def _run_guarded(
         if _is_infrastructure(exc):
             raise
         log.exception("job %s: %s failed", job["id"], label)
-        _fail(ctx, job, f"{job['stage'] or job['stages'][0]} failed: {exc}")
+        stage = job["stage"] or job["stages"][0]
+        if is_storage_full(exc):
+            _fail(ctx, job, f"{stage} failed: {STORAGE_FULL_JOB} ({exc})")
+        else:
+            _fail(ctx, job, f"{stage} failed: {exc}")
         return None
 
 
@@ -493,6 +498,10 @@ def _log_entry(step: int, stage: str, elapsed: float) -> dict[str, Any]:
 
 def _log_step(ctx: WorkerContext, job_id: str, step: int, stage: str, elapsed: float) -> None:
     ctx.jobs.log_chunk(job_id, _log_entry(step, stage, elapsed))
+
+
+# A job stopped by a full disk: its checkpoints are removed (room again), the user resubmits.
+STORAGE_FULL_JOB = "the storage is full; free space, then submit the job again"
 
 
 def _is_infrastructure(exc: BaseException) -> bool:
