@@ -126,13 +126,13 @@ def main(argv: list[str] | None = None) -> int:
             if bracket
             else anchors[-1]["reference"]
         )
-        e2e = ratios(r["scans"] * r["particles"] / r["wall_s"], refs)
+        rate = r["scans"] * r["particles"] / r["wall_s"]
+        e2e = ratios(rate, refs)
         filt = ratios(r["scans"] * r["particles"] / r["engine_s"], refs)
         r["anchor_particle_scans_per_second"] = {
             st: a["particle_scans_per_second"] for st, a in refs.items()
         }
         print(f"  {r['drive']} rep {r['rep']} {r['tree']}: end to end {e2e}; filter {filt}")
-        rate = r["scans"] * r["particles"] / r["wall_s"]
         loops = rate / refs["loops"]["particle_scans_per_second"]
         lowest[r["tree"]] = min(lowest.get(r["tree"], math.inf), loops)
     for name, value in lowest.items():

@@ -41,18 +41,8 @@ fi
 
 mkdir -p "$OUT"
 echo "== starting the stack"
-# A rebuild leaves the image it replaces behind (1.45 GB each): remove those, keep the rest.
-built_images="${SLAM_IMAGE:-slam-service:latest} ${PROMETHEUS_IMAGE:-slam-service-prometheus:latest}"
-image_id() { docker image inspect --format '{{.Id}}' "$1" 2>/dev/null || true; }
-declare -A before
-for tag in $built_images; do before[$tag]=$(image_id "$tag"); done
-docker compose up -d --build --wait
-for tag in $built_images; do
-    old=${before[$tag]}
-    if [ -n "$old" ] && [ "$old" != "$(image_id "$tag")" ]; then
-        docker image rm "$old" >/dev/null 2>&1 || true
-    fi
-done
+bash scripts/compose_build.sh  # removes the images it replaces (1.45 GB each)
+docker compose up -d --wait
 echo "== the stack is up after ${SECONDS} s"
 
 # Inside the image: the generator's stage lines (its JSON report stays in the drive's

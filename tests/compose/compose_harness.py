@@ -27,20 +27,6 @@ CHUNK_SCANS = 250
 DRIVE_SECONDS = 30.0
 
 
-# The images docker-compose.yml builds: (variable naming the tag, its default).
-_BUILT_IMAGES = (
-    ("SLAM_IMAGE", "slam-service:latest"),
-    ("PROMETHEUS_IMAGE", "slam-service-prometheus:latest"),
-)
-
-
-def _image_id(tag: str) -> str:
-    proc = subprocess.run(
-        ["docker", "image", "inspect", "--format", "{{.Id}}", tag], capture_output=True, text=True
-    )
-    return proc.stdout.strip() if proc.returncode == 0 else ""
-
-
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -79,15 +65,18 @@ class Stack:
         return proc.stdout
 
     def build(self) -> None:
-        """Build the project's images and delete the ones the new build replaced: the
-        legacy builder keeps each superseded image (1.45 GB) as an untagged layer, and
-        repeated runs filled a disk until pip could not install (session 15's CI)."""
-        tags = [self.env.get(k, d) for k, d in _BUILT_IMAGES]
-        before = {tag: _image_id(tag) for tag in tags}
-        self.compose("build", timeout=1800)
-        for tag, old in before.items():
-            if old and old != _image_id(tag):
-                subprocess.run(["docker", "image", "rm", old], capture_output=True)
+        """Build the project's images with ``scripts/compose_build.sh`` (which deletes the
+        ones a build replaced, as the demo does)."""
+        proc = subprocess.run(
+            ["bash", "scripts/compose_build.sh", "-p", PROJECT],
+            cwd=REPO,
+            env=self.env,
+            capture_output=True,
+            text=True,
+            timeout=1800,
+        )
+        if proc.returncode != 0:
+            raise AssertionError(f"compose_build.sh failed:\n{proc.stderr[-3000:]}")
 
     def redis(self, *args: str) -> str:
         return self.compose("exec", "-T", "redis", "redis-cli", *args)
