@@ -159,12 +159,13 @@ class TiledGrid:
         rows, cols = np.nonzero(self.table >= 0)
         if rows.size == 0:
             return DenseMap(np.zeros((0, 0), np.float32), np.zeros(2), self.resolution, 0, 0)
-        r_lo, r_hi, c_lo, c_hi = rows.min(), rows.max(), cols.min(), cols.max()
-        out = np.zeros(((r_hi - r_lo + 1) * ts, (c_hi - c_lo + 1) * ts), dtype=np.float32)
-        for r, c in zip(rows, cols, strict=True):
-            t = self.table[r, c]
-            rr, cc = (r - r_lo) * ts, (c - c_lo) * ts
-            out[rr : rr + ts, cc : cc + ts] = self.pool[t]
+        r_lo, c_lo = rows.min(), cols.min()
+        n_rows, n_cols = rows.max() - r_lo + 1, cols.max() - c_lo + 1
+        out = np.zeros((n_rows * ts, n_cols * ts), dtype=np.float32)
+        # every tile in one assignment, through a (tile row, tile col, y, x) view: a loop
+        # over the tiles held the GIL (the render draws the map on a thread)
+        blocks = out.reshape(n_rows, ts, n_cols, ts).transpose(0, 2, 1, 3)
+        blocks[rows - r_lo, cols - c_lo] = self.pool[self.table[rows, cols]]
         ix0 = int((self.tx0 + c_lo) * ts)
         iy0 = int((self.ty0 + r_lo) * ts)
         origin = np.array([ix0, iy0], dtype=np.float64) * self.resolution
