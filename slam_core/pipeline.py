@@ -113,16 +113,17 @@ def run_slam(
                 timings=timings,
                 video=video,
             )
+        t3 = time.perf_counter()
+        result = final_result(engine, params)
+        timings["backend"] = time.perf_counter() - t3
     except BaseException:
         if video is not None:
-            with contextlib.suppress(SlamError):
+            with contextlib.suppress(SlamError):  # its own error would hide the run's
                 video.close()
         raise
     if video is not None:
+        # ffmpeg has encoded the last frames in its own processes while the back end ran
         video.close()
-    t3 = time.perf_counter()
-    result = final_result(engine, params)
-    timings["backend"] = time.perf_counter() - t3
     result.stats["profile"] = choice.to_json()
     builder = new_texture_builder(dataset, result.trajectory, params.texture)
     if builder is not None:
