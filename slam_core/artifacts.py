@@ -30,6 +30,7 @@ from slam_core.mapdraw import (
     draw_markers,
     paint_texture,
     thicken_walls,
+    two_colours,
     wall_thickness,
 )
 from slam_core.trajectory import Trajectory
@@ -64,18 +65,6 @@ def _reduced(dense: DenseMap) -> tuple[np.ndarray, int]:
     return lo, step
 
 
-def _two_colours(mask: np.ndarray, off: tuple[int, ...], on: tuple[int, ...]) -> np.ndarray:
-    """(H, W, 3) uint8: colour ``on`` where the (H, W) bool ``mask`` is set, else ``off``.
-    OpenCV's table lookup, outside the GIL and on all cores: 3x faster than a palette
-    ``np.take`` alone, more beside the trajectories' text."""
-    if mask.size == 0:
-        return np.zeros((*mask.shape, 3), dtype=np.uint8)
-    table = np.zeros((256, 1, 3), dtype=np.uint8)
-    table[0, 0], table[1, 0] = off, on
-    index = mask.view(np.uint8)
-    return cv2.LUT(cv2.merge([index, index, index]), table)
-
-
 def map_image(
     dense: DenseMap,
     paths: dict[str, np.ndarray],
@@ -94,7 +83,7 @@ def map_image(
     lo, step = _reduced(dense)
     cell = dense.resolution * step
     free = lo < -occupied_threshold
-    img = _two_colours(free, COLOURS["unknown"], COLOURS["free"])
+    img = two_colours(free, COLOURS["unknown"], COLOURS["free"])
     if texture is not None and lo.size:
         paint_texture(img, dense.origin, cell, *texture, where=free)
     img = img[::-1].copy()  # row 0 = lowest y in the map, top of the picture = north

@@ -24,7 +24,14 @@ from numba import njit
 
 from slam_core.errors import SlamError
 from slam_core.grid import TiledGrid
-from slam_core.mapdraw import COLOURS, annotate, paint_texture, thicken_walls, wall_thickness
+from slam_core.mapdraw import (
+    COLOURS,
+    annotate,
+    paint_texture,
+    thicken_walls,
+    two_colours,
+    wall_thickness,
+)
 
 PARTICLE_COLOUR = (60, 220, 60)
 
@@ -124,9 +131,7 @@ def draw_frame(
 ) -> np.ndarray:
     """:func:`render_frame` from a :class:`FrameView` (same arguments otherwise)."""
     lo, origin, cell = view.log_odds, view.origin, view.cell
-    img = np.empty((*lo.shape, 3), np.uint8)
-    img[:] = COLOURS["unknown"]
-    img[lo < 0] = COLOURS["free"]
+    img = two_colours(lo < 0, COLOURS["unknown"], COLOURS["free"])
     if texture is not None and lo.size:
         paint_texture(img, origin, cell, *texture)
     img = img[::-1].copy()  # north up
