@@ -16,7 +16,7 @@ from slam_core.config import RunParams
 from slam_core.frames import frame_caption
 from slam_core.io.dataset import open_dataset
 from slam_core.lidar import points_in_vehicle, valid_mask, vehicle_to_world
-from slam_core.mapdraw import COLOURS, INK, STRIP_BACKGROUND, nice_length
+from slam_core.mapdraw import COLOURS, INK, STRIP_BACKGROUND, nice_length, two_colours
 from slam_core.pipeline import run_slam
 
 PARAMS = {"particles": 20, "seed": 2, "max_scans": 1200, "frame_every": 600, "rerun": True}
@@ -192,3 +192,17 @@ def test_frames_carry_time_and_scan_counter(run: tuple[Path, dict[str, Any]]) ->
 )
 def test_scale_bar_length_is_a_round_number(limit: float, expected: float) -> None:
     assert nice_length(limit) == expected
+
+
+def test_two_colours_paints_as_a_masked_assignment() -> None:
+    """The map picture's and the frames' two colours (OpenCV's table lookup) are the
+    pixels of the masked assignment they replaced, for any mask layout, empty too."""
+    rng = np.random.default_rng(4)
+    off, on = COLOURS["unknown"], COLOURS["free"]
+    full = rng.random((37, 53)) < 0.4
+    for mask in (full, full[::-1], full[:, ::3], full[:0], np.ones((1, 1), bool)):
+        expected = np.empty((*mask.shape, 3), np.uint8)
+        expected[:] = off
+        expected[mask] = on
+        got = two_colours(mask, off, on)
+        assert got.dtype == np.uint8 and np.array_equal(got, expected)
