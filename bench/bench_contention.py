@@ -4,7 +4,7 @@
 
 The filter runs on one core (its matcher is serial: process CPU equals wall time), so the
 second core looks free for work of the back end or the products. This measures what such
-work costs the filter: per drive and rep, the filter alone (``SlamEngine.run``, the
+work costs the filter: per drive and rep, the filter alone (``bench_loops.engine_of``, the
 default parameters as the profile resolves them, no back end, no frames), then with a
 thread beside it doing one kind of work until the filter ends:
 
@@ -36,16 +36,12 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+from bench_loops import engine_of
 from numba import njit
 
 from slam_core.config import RunParams
-from slam_core.engine import SlamEngine
 from slam_core.frames import VideoStream
-from slam_core.io.dataset import open_dataset
-from slam_core.motion import odometry_of
-from slam_core.pipeline import prepare_inputs
 from slam_core.products import frames_ahead, run_with_frames
-from slam_core.profiles import resolve
 
 
 @njit(nogil=True, cache=True)
@@ -101,19 +97,11 @@ BESIDE: dict[str, Callable[[threading.Event], None]] = {
 }
 
 
-def new_engine(drive: Path) -> SlamEngine:
-    dataset = open_dataset(drive)
-    params = RunParams(loop_closure=False)
-    inputs = prepare_inputs(dataset, params, odometry_of(dataset))
-    params, _ = resolve(params, inputs)
-    return SlamEngine(inputs, params.model_copy(update={"loop_closure": False}))
-
-
 def filter_beside(drive: Path, kind: str) -> tuple[float, float]:
     """Wall and CPU seconds (of the filter's own thread) of the filter over ``drive`` with
     work of ``kind`` beside it: where the thread's CPU grows with the wall time, the two
     share the hardware; where only the wall time grows, the filter waited (the GIL)."""
-    engine = new_engine(drive)
+    engine = engine_of(drive, {})[0]
     if kind == "frames":
         with tempfile.TemporaryDirectory() as tmp:
             out = Path(tmp)
@@ -148,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     _memory(_BIG, _INDEX[:10])
     kinds = ["compute", "memory", "mixed", *(["python"] if args.python else []), "frames"]
     for drive in args.drive:
-        new_engine(drive).run(200)  # the kernels compiled and loaded before timing
+        engine_of(drive, {})[0].run(200)  # the kernels compiled and loaded before timing
         ratios: dict[str, list[tuple[float, float]]] = {kind: [] for kind in kinds}
         for rep in range(args.reps):
             # each kind between two runs alone, and set against their mean

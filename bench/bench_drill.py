@@ -37,9 +37,15 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests" / "service"))
 sys.path.insert(0, str(REPO / "tests"))
 
-import svc_harness  # noqa: E402
 from shared_paths import REAL_PARAM  # noqa: E402
-from svc_harness import KEYS, ApiServer, RedisServer, Worker, wait_until  # noqa: E402
+from svc_harness import (  # noqa: E402
+    KEYS,
+    ApiServer,
+    RedisServer,
+    Worker,
+    process_env,
+    wait_until,
+)
 
 BLOCK = 1 << 20
 AUTH = {"Authorization": f"Bearer {KEYS['alice']}"}
@@ -249,7 +255,7 @@ def main() -> None:
         root = Path(tmp)
         server = RedisServer(root / "redis")
         server.start()
-        env = svc_harness.process_env(
+        env = process_env(
             server.url,
             root / "storage",
             ",".join(KEYS.values()),
